@@ -1,0 +1,36 @@
+"""The one exception hierarchy of datafarm.
+
+Every error a user can cause (bad input files, bad arrays, bad configs) is a
+`DatafarmError`; the CLI turns it into a one-line message and a non-zero exit.
+`assert` is kept for internal invariants only.
+"""
+
+from __future__ import annotations
+
+
+class DatafarmError(Exception):
+    """Base class of every error datafarm raises on purpose."""
+
+
+class InputError(DatafarmError, ValueError):
+    """An array or argument has the wrong shape, dtype or value."""
+
+
+class ConfigError(DatafarmError, ValueError):
+    """A configuration value is out of range or inconsistent."""
+
+
+class DataError(DatafarmError):
+    """A file or dataset on disk is malformed (names the file, episode or field)."""
+
+
+class AssetError(DatafarmError):
+    """A robot or scene asset (mesh, MJCF) cannot be found or loaded."""
+
+
+class BundleVersionError(DataError):
+    """A saved bundle was written by an incompatible format version."""
+
+
+class PlanningError(DatafarmError):
+    """The planner could not produce a feasible plan (carries a failure reason)."""

@@ -1,0 +1,20 @@
+"""Shared fixtures. Everything is built in the test (tmp_path); nothing is downloaded."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from datafarm.robot import mj_model
+
+
+@pytest.fixture(scope="session")
+def robot_model() -> mujoco.MjModel:
+    """Robot + table model, compiled once per session (do not mutate)."""
+    return mj_model()
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(0)
