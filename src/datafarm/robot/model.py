@@ -11,6 +11,8 @@ x forward over the table, z up. The table top is the plane z = TABLE_TOP_Z.
 
 from __future__ import annotations
 
+import copy
+import functools
 import importlib.util
 from pathlib import Path
 
@@ -87,9 +89,17 @@ def robot_spec() -> mujoco.MjSpec:
     return spec
 
 
-def mj_model() -> mujoco.MjModel:
-    """Compiled robot + table model (a fresh copy; callers may modify it)."""
+@functools.lru_cache(maxsize=1)
+def _compiled_model() -> mujoco.MjModel:
     return robot_spec().compile()
+
+
+def mj_model() -> mujoco.MjModel:
+    """Compiled robot + table model: a fresh copy each call, so callers may modify it.
+
+    Compiling parses ~80 meshes (about a second), so it is done once and copied (~30 ms).
+    """
+    return copy.deepcopy(_compiled_model())
 
 
 def arm_qpos_indices(model: mujoco.MjModel) -> np.ndarray:

@@ -1,0 +1,1 @@
+"""Benchmarks: each `bench_<name>.py` defines `run(quick: bool = False) -> dict[str, float]`."""
