@@ -1,0 +1,1 @@
+"""Reference data and reference models: readers, synthetic corpus, p_conf, encoder, bundle."""
