@@ -8,6 +8,7 @@ and exit code 2; nothing half-written is left behind (writers rename temporary f
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import typer
 
@@ -31,9 +32,65 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def main(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version."
+    ),
 ) -> None:
     """datafarm: generate, align, record and score robot demonstrations."""
+
+
+reference_app = typer.Typer(
+    help="Reference corpora: the built-in synthetic teleoperation corpus.", no_args_is_help=True
+)
+app.add_typer(reference_app, name="reference")
+
+
+@reference_app.command("synth")
+def reference_synth(
+    episodes: int = typer.Option(300, "--episodes", "-n", min=1, help="Number of episodes."),
+    seed: int = typer.Option(0, "--seed", help="Corpus seed (same seed -> identical data)."),
+    out: str = typer.Option(..., "--out", help="Dataset root (DIR/meta/info.json)."),
+    fmt: str = typer.Option("v21", "--format", help="LeRobot layout: v21 (openpi) or v30."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset already at --out."),
+) -> None:
+    """Build the synthetic teleoperation corpus (a stand-in for DROID) as a LeRobot dataset."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from datafarm.errors import InputError
+    from datafarm.reference.synthetic import build_corpus
+
+    versions = {"v21": "v2.1", "v30": "v3.0"}
+    if fmt not in versions:
+        raise InputError(f"--format must be one of {sorted(versions)}, got {fmt!r}")
+    columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns) as bar:
+        task = bar.add_task("synthesizing episodes", total=episodes)
+        summary = build_corpus(
+            Path(out),
+            episodes,
+            seed,
+            version=versions[fmt],
+            overwrite=overwrite,
+            progress=lambda done: bar.update(task, completed=done),
+        )
+    typer.echo(summary.line())
+
+
+@app.command("scene")
+def scene(
+    task: str = typer.Option(..., "--task", help="Task: plate, tray or sort."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Scene seed (same seed -> same scene)."),
+    out: str = typer.Option(..., "--out", help="PNG file to write (the three camera views side by side)."),
+) -> None:
+    """Render the three camera views (exterior 1, exterior 2, wrist) of a task's initial scene."""
+    from datafarm.sim.render import save_png, station_views
+    from datafarm.sim.station import Station
+    from datafarm.tasks.scenes import sample_scene
+
+    spec = sample_scene(task, seed)
+    station = Station(spec.objects)
+    path = save_png(station_views(station.model, station.data), out)
+    typer.echo(f"{spec.task} seed {spec.seed}: {spec.instruction!r} -> {path}")
 
 
 def run() -> None:

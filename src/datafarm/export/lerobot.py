@@ -1,0 +1,627 @@
+"""LeRobot dataset writers: v2.1 (the layout openpi's DROID fine-tuning reads) and v3.0.
+
+Both layouts are written directly with pyarrow and json: the `lerobot` library pulls in heavy
+dependencies (torchvision, av, datasets, huggingface_hub) that this package does not need, and
+the on-disk format is small and documented. The field names below were checked against
+lerobot's own dataset code (`lerobot/common/datasets/utils.py` and `lerobot_dataset.py` of the
+v2.1 era; `src/lerobot/datasets/dataset_metadata.py` and `utils.py` of v3.0) and openpi's
+`examples/droid/convert_droid_data_to_lerobot.py`.
+
+Layout v2.1 (``root`` is the dataset root)::
+
+    meta/info.json             codebase_version "v2.1", fps, robot_type, features, totals,
+                               chunks_size, data_path, video_path (null: images live in parquet)
+    meta/episodes.jsonl        {"episode_index", "tasks": [instruction], "length"} per line
+    meta/tasks.jsonl           {"task_index", "task"} per line
+    meta/episodes_stats.jsonl  {"episode_index", "stats": {feature: {min, max, mean, std, count}}}
+    data/chunk-000/episode_000000.parquet   one file per episode
+
+Layout v3.0::
+
+    meta/info.json             codebase_version "v3.0", data_path
+                               "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+    meta/episodes/chunk-000/file-000.parquet  one row per episode: episode_index, tasks, length,
+                               data/chunk_index, data/file_index, dataset_from_index,
+                               dataset_to_index, meta/episodes/chunk_index, meta/episodes/file_index,
+                               stats/<feature>/<min|max|mean|std|count>
+    meta/tasks.parquet         task_index, indexed (pandas metadata) by the task string
+    meta/stats.json            statistics aggregated over all episodes
+    data/chunk-000/file-000.parquet  many episodes per file
+
+Frame columns (both versions, the names of openpi's DROID example): `joint_position`
+(fixed-size list of 7 float32), `gripper_position` (float32: LeRobot stores shape-(1,)
+features as scalars), `actions` (8 float32: 7 joint velocities + gripper position), optional
+`cartesian_position` (6 float32, [x, y, z, roll, pitch, yaw]), optional images
+`exterior_image_1_left`, `exterior_image_2_left`, `wrist_image_left` (dtype "image",
+180 x 320 x 3, stored as the Hugging Face image struct {bytes: PNG, path}), then LeRobot's
+default columns `timestamp` (float32), `frame_index`, `episode_index`, `index`, `task_index`
+(int64). The parquet schema carries the Hugging Face `datasets` feature description (schema
+metadata key "huggingface"), so `datasets.load_dataset("parquet", ...)` decodes the images.
+
+Atomic commits: every file is written under a temporary dot-name and renamed into place
+(`os.replace`), data files first, then the metadata, `meta/info.json` last. `info.json` is the
+commit record: a crash at any point leaves the episodes committed before it readable and
+consistent; at worst one data file of the interrupted commit exists that no metadata lists yet.
+`add_episodes` commits a whole group at once (one metadata rewrite for the group).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from PIL import Image
+
+from datafarm.errors import ConfigError, DataError, InputError
+from datafarm.reference.episode import Episode
+
+Version = Literal["v2.1", "v3.0"]
+IMAGE_KEYS: tuple[str, ...] = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")
+IMAGE_SHAPE: tuple[int, int, int] = (180, 320, 3)  # DROID RLDS resolution (height, width, channel)
+DEFAULT_CHUNK_SIZE = 1000
+V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V30_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
+# lerobot's check_timestamps_sync tolerance: timestamps must sit on the 1/fps grid.
+TIMESTAMP_TOL_S = 1e-4
+STAT_KEYS = ("min", "max", "mean", "std", "count")
+
+
+@dataclass(frozen=True)
+class DatasetSpec:
+    """What a dataset holds. Defaults: openpi's DROID layout, LeRobot v2.1, 15 Hz, no images.
+
+    version: "v2.1" (openpi) or "v3.0" (current lerobot).
+    image_keys: image features to write (a subset of IMAGE_KEYS or any names), each
+      (T, *image_shape) uint8 per episode.
+    cartesian: also write `cartesian_position` (6) [x, y, z, roll, pitch, yaw].
+    action_dim: width of `actions` (8 = 7 joint velocities + gripper position).
+    chunks_size: v2.1 episodes per chunk folder; v3.0 files per chunk folder.
+    episodes_per_file: v3.0 only, episodes per data file before a new file is started.
+    source_prefix: written to info.json as "datafarm_source" (the readers' episode-id prefix).
+    """
+
+    version: Version = "v2.1"
+    fps: int = 15
+    robot_type: str = "panda"
+    image_keys: tuple[str, ...] = ()
+    image_shape: tuple[int, int, int] = IMAGE_SHAPE
+    cartesian: bool = False
+    action_dim: int = 8
+    chunks_size: int = DEFAULT_CHUNK_SIZE
+    episodes_per_file: int = 50
+    source_prefix: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.version not in ("v2.1", "v3.0"):
+            raise ConfigError(f"version must be 'v2.1' or 'v3.0', got {self.version!r}")
+        if self.fps <= 0:
+            raise ConfigError(f"fps must be positive, got {self.fps}")
+        if len(self.image_shape) != 3 or self.image_shape[2] != 3 or min(self.image_shape) <= 0:
+            raise ConfigError(f"image_shape must be (height, width, 3), got {self.image_shape}")
+        if len(set(self.image_keys)) != len(self.image_keys):
+            raise ConfigError(f"image_keys has duplicates: {self.image_keys}")
+        if self.action_dim <= 0 or self.chunks_size <= 0 or self.episodes_per_file <= 0:
+            raise ConfigError("action_dim, chunks_size and episodes_per_file must be positive")
+
+
+# ---------------------------------------------------------------------------------------------
+# Features: info.json entries, Arrow types, Hugging Face `datasets` descriptions
+
+
+def features_of(spec: DatasetSpec) -> dict[str, dict[str, Any]]:
+    """The `features` entry of meta/info.json, in column order (images first, as openpi)."""
+    feats: dict[str, dict[str, Any]] = {}
+    for key in spec.image_keys:
+        feats[key] = {
+            "dtype": "image",
+            "shape": list(spec.image_shape),
+            "names": ["height", "width", "channel"],
+        }
+    feats["joint_position"] = {"dtype": "float32", "shape": [7], "names": ["joint_position"]}
+    feats["gripper_position"] = {"dtype": "float32", "shape": [1], "names": ["gripper_position"]}
+    feats["actions"] = {"dtype": "float32", "shape": [spec.action_dim], "names": ["actions"]}
+    if spec.cartesian:
+        feats["cartesian_position"] = {"dtype": "float32", "shape": [6], "names": ["cartesian_position"]}
+    feats["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
+    for key in INDEX_FEATURES[1:]:
+        feats[key] = {"dtype": "int64", "shape": [1], "names": None}
+    return feats
+
+
+_IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+
+
+def _arrow_type(ft: Mapping[str, Any]) -> pa.DataType:
+    """Arrow type of a feature, as `datasets` stores it (shape (1,) -> scalar, (n,) -> fixed list)."""
+    if ft["dtype"] == "image":
+        return _IMAGE_STRUCT
+    value = pa.from_numpy_dtype(np.dtype(ft["dtype"]))
+    return value if list(ft["shape"]) == [1] else pa.list_(value, int(ft["shape"][0]))
+
+
+def _hf_feature(ft: Mapping[str, Any]) -> dict[str, Any]:
+    """The `datasets` serialisation of a feature (Image, Value or fixed-length Sequence)."""
+    if ft["dtype"] == "image":
+        return {"_type": "Image"}
+    value = {"dtype": ft["dtype"], "_type": "Value"}
+    if list(ft["shape"]) == [1]:
+        return value
+    return {"feature": value, "length": int(ft["shape"][0]), "_type": "Sequence"}
+
+
+def frame_schema(features: Mapping[str, Mapping[str, Any]]) -> pa.Schema:
+    """Arrow schema of the data files, with the `datasets` description as schema metadata."""
+    fields = [pa.field(k, _arrow_type(ft)) for k, ft in features.items()]
+    hf = {"info": {"features": {k: _hf_feature(ft) for k, ft in features.items()}}}
+    return pa.schema(fields, metadata={b"huggingface": json.dumps(hf).encode()})
+
+
+# ---------------------------------------------------------------------------------------------
+# Statistics (per feature: min, max, mean, std, count), as lerobot's compute_episode_stats
+
+
+def _vector_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    """x: (T,) or (T, D) -> stats of shape (1,) or (D,), count (1,)."""
+    x2 = x.reshape(len(x), -1).astype(np.float64)  # (T, D)
+    return {
+        "min": x2.min(axis=0),
+        "max": x2.max(axis=0),
+        "mean": x2.mean(axis=0),
+        "std": x2.std(axis=0),
+        "count": np.array([len(x2)], dtype=np.int64),
+    }
+
+
+def _sample_count(n: int) -> int:
+    """How many frames lerobot samples for image statistics (n**0.75, at least 100, at most 10k)."""
+    return min(n, max(100, min(int(n**0.75), 10_000)))
+
+
+def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+    """images: (T, H, W, 3) uint8 -> per-channel stats (3, 1, 1) in [0, 1] over sampled frames."""
+    idx = np.round(np.linspace(0, len(images) - 1, _sample_count(len(images)))).astype(int)
+    x = images[idx].astype(np.float64) / 255.0  # (N, H, W, 3)
+    axes = (0, 1, 2)
+    out = {
+        "min": x.min(axis=axes),
+        "max": x.max(axis=axes),
+        "mean": x.mean(axis=axes),
+        "std": x.std(axis=axes),
+    }
+    stats = {k: v.reshape(3, 1, 1) for k, v in out.items()}
+    stats["count"] = np.array([len(idx)], dtype=np.int64)
+    return stats
+
+
+def aggregate_stats(
+    parts: Sequence[Mapping[str, Mapping[str, np.ndarray]]],
+) -> dict[str, dict[str, np.ndarray]]:
+    """Combine per-episode statistics: count-weighted mean, pooled variance, min of mins, ..."""
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for key in parts[0]:
+        counts = np.array([float(p[key]["count"][0]) for p in parts])  # (E,)
+        w = (counts / counts.sum()).reshape(-1, *([1] * np.ndim(parts[0][key]["mean"])))
+        means = np.stack([p[key]["mean"] for p in parts])  # (E, ...)
+        stds = np.stack([p[key]["std"] for p in parts])
+        mean = (w * means).sum(axis=0)
+        var = (w * (stds**2 + (means - mean) ** 2)).sum(axis=0)
+        out[key] = {
+            "min": np.min(np.stack([p[key]["min"] for p in parts]), axis=0),
+            "max": np.max(np.stack([p[key]["max"] for p in parts]), axis=0),
+            "mean": mean,
+            "std": np.sqrt(np.maximum(var, 0.0)),
+            "count": np.array([int(counts.sum())], dtype=np.int64),
+        }
+    return out
+
+
+def _jsonable_stats(stats: Mapping[str, Mapping[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
+    return {k: {s: np.asarray(v).tolist() for s, v in st.items()} for k, st in stats.items()}
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomic file writes
+
+
+def _tmp_path(path: Path) -> Path:
+    """A hidden sibling that no reader globbing "*.parquet" / "*.json" picks up."""
+    return path.with_name(f".{path.name}.tmp")
+
+
+def _atomic_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _tmp_path(path)
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def _atomic_table(path: Path, table: pa.Table) -> None:
+    sink = io.BytesIO()
+    pq.write_table(table, sink, compression="snappy")
+    _atomic_bytes(path, sink.getvalue())
+
+
+def _jsonl(rows: Sequence[Mapping[str, Any]]) -> bytes:
+    return "".join(json.dumps(r, ensure_ascii=False) + "\n" for r in rows).encode()
+
+
+def _json(obj: Any) -> bytes:
+    return (json.dumps(obj, indent=4, ensure_ascii=False) + "\n").encode()
+
+
+# ---------------------------------------------------------------------------------------------
+# One episode -> columns
+
+
+@dataclass(frozen=True)
+class _Prepared:
+    """One checked episode: its Arrow table (without the dataset-level indices) and stats."""
+
+    columns: dict[str, pa.Array]
+    stats: dict[str, dict[str, np.ndarray]]
+    length: int
+    task: str
+
+
+def _check_shape(arr: np.ndarray, shape: tuple[int, ...], name: str, source: str) -> None:
+    if arr.shape != shape:
+        raise InputError(f"episode {source!r}: field {name!r} has shape {arr.shape}, expected {shape}")
+    if arr.dtype != np.uint8 and not np.all(np.isfinite(arr)):
+        raise InputError(f"episode {source!r}: field {name!r} has non-finite values")
+
+
+def _check_timestamps(t: np.ndarray, fps: int, source: str) -> np.ndarray:
+    """Episode timestamps shifted to start at 0; they must lie on the 1/fps grid (lerobot checks)."""
+    rel = t - t[0]
+    grid = np.arange(len(t)) / fps
+    bad = np.abs(rel - grid) > TIMESTAMP_TOL_S
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise InputError(
+            f"episode {source!r}: field 'timestamp' at frame {k} is {rel[k]:.6f} s after the start, "
+            f"expected {grid[k]:.6f} s at {fps} fps"
+        )
+    return grid.astype(np.float32)
+
+
+def _png(img: np.ndarray) -> bytes:
+    sink = io.BytesIO()
+    Image.fromarray(img).save(sink, format="PNG", compress_level=6)
+    return sink.getvalue()
+
+
+def _image_column(images: np.ndarray) -> pa.Array:
+    rows = [{"bytes": _png(img), "path": f"frame_{k:06d}.png"} for k, img in enumerate(images)]
+    return pa.array(rows, type=_IMAGE_STRUCT)
+
+
+def _vector_column(x: np.ndarray, width: int) -> pa.Array:
+    flat = pa.array(np.ascontiguousarray(x, dtype=np.float32).reshape(-1))
+    return pa.FixedSizeListArray.from_arrays(flat, width)
+
+
+def _prepare(ep: Episode, images: Mapping[str, np.ndarray] | None, spec: DatasetSpec) -> _Prepared:
+    """Check one episode against the spec and build its frame columns and statistics."""
+    T, src = ep.num_frames, ep.source
+    if ep.actions is None:
+        raise InputError(f"episode {src!r}: field 'actions' is missing")
+    _check_shape(ep.joint_position, (T, 7), "joint_position", src)
+    _check_shape(ep.actions, (T, spec.action_dim), "actions", src)
+    cols: dict[str, pa.Array] = {}
+    stats: dict[str, dict[str, np.ndarray]] = {}
+    images = images or {}
+    if set(images) != set(spec.image_keys):
+        raise InputError(
+            f"episode {src!r}: images {sorted(images)}, the dataset declares {list(spec.image_keys)}"
+        )
+    for key in spec.image_keys:
+        img = np.asarray(images[key])
+        _check_shape(img, (T, *spec.image_shape), key, src)
+        if img.dtype != np.uint8:
+            raise InputError(f"episode {src!r}: field {key!r} must be uint8, got {img.dtype}")
+        cols[key], stats[key] = _image_column(img), _image_stats(img)
+    vectors: dict[str, np.ndarray] = {
+        "joint_position": ep.joint_position,
+        "gripper_position": ep.gripper_position,
+        "actions": ep.actions,
+    }
+    if spec.cartesian:
+        if ep.cartesian_position is None:
+            raise InputError(f"episode {src!r}: field 'cartesian_position' is missing")
+        vectors["cartesian_position"] = ep.cartesian_position
+    for key, x in vectors.items():
+        x32 = x.astype(np.float32)
+        cols[key] = pa.array(x32) if x.ndim == 1 else _vector_column(x32, x.shape[1])
+        stats[key] = _vector_stats(x32)
+    ts = _check_timestamps(ep.timestamp, spec.fps, src)
+    cols["timestamp"], stats["timestamp"] = pa.array(ts), _vector_stats(ts)
+    cols["frame_index"] = pa.array(np.arange(T, dtype=np.int64))
+    stats["frame_index"] = _vector_stats(np.arange(T))
+    return _Prepared(columns=cols, stats=stats, length=T, task=ep.instruction)
+
+
+# ---------------------------------------------------------------------------------------------
+# The writer
+
+
+@dataclass
+class _State:
+    """What the writer has committed so far (mirrors the metadata files)."""
+
+    episodes: list[dict[str, Any]] = field(default_factory=list)
+    episode_stats: list[dict[str, dict[str, np.ndarray]]] = field(default_factory=list)
+    tasks: dict[str, int] = field(default_factory=dict)
+    total_frames: int = 0
+    # v3.0: the open data/meta file (chunk, file) and its episodes' tables and metadata rows
+    file_key: tuple[int, int] = (0, 0)
+    file_tables: list[pa.Table] = field(default_factory=list)
+    file_rows: list[dict[str, Any]] = field(default_factory=list)
+
+
+class LeRobotWriter:
+    """Writes episodes into a LeRobot dataset rooted at `root` (`root/meta/info.json`).
+
+    >>> w = LeRobotWriter(out, DatasetSpec(version="v2.1"))
+    >>> w.add_episode(episode)                 # committed atomically on return
+    >>> w.add_episodes(episodes)               # a group, committed at once
+
+    The root must not hold a dataset already unless `overwrite=True` (which deletes its
+    `meta/` and `data/` folders first). `provenance` is saved as `meta/datafarm.json`.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        spec: DatasetSpec | None = None,
+        *,
+        overwrite: bool = False,
+        provenance: Mapping[str, Any] | None = None,
+    ) -> None:
+        self.root = Path(root)
+        self.spec = spec or DatasetSpec()
+        self.features = features_of(self.spec)
+        self.schema = frame_schema(self.features)
+        self._state = _State()
+        self._prepare_root(overwrite)
+        if provenance is not None:
+            _atomic_bytes(self.root / "meta" / "datafarm.json", _json(dict(provenance)))
+        self._write_info()
+
+    def _prepare_root(self, overwrite: bool) -> None:
+        if (self.root / "meta" / "info.json").exists() or (self.root / "data").exists():
+            if not overwrite:
+                raise DataError(f"{self.root}: already holds a dataset (pass overwrite=True to replace it)")
+            for sub in ("meta", "data"):
+                shutil.rmtree(self.root / sub, ignore_errors=True)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    @property
+    def total_episodes(self) -> int:
+        return len(self._state.episodes)
+
+    @property
+    def total_frames(self) -> int:
+        return self._state.total_frames
+
+    def add_episode(self, episode: Episode, images: Mapping[str, np.ndarray] | None = None) -> int:
+        """Append one episode (committed atomically); returns its episode_index."""
+        return self.add_episodes([episode], None if images is None else [images])[0]
+
+    def add_episodes(
+        self, episodes: Sequence[Episode], images: Sequence[Mapping[str, np.ndarray]] | None = None
+    ) -> list[int]:
+        """Append a group of episodes, committed at once; returns their episode indices.
+
+        images: per episode, {image_key: (T, H, W, 3) uint8}, the keys of `spec.image_keys`.
+        """
+        if images is not None and len(images) != len(episodes):
+            raise InputError(f"got {len(images)} image sets for {len(episodes)} episodes")
+        prepared = [
+            _prepare(ep, None if images is None else images[i], self.spec) for i, ep in enumerate(episodes)
+        ]
+        if self.spec.version == "v2.1":
+            return self._commit_v21(prepared)
+        return self._commit_v30(prepared)
+
+    # ----- shared bookkeeping
+
+    def _task_index(self, task: str) -> int:
+        return self._state.tasks.setdefault(task, len(self._state.tasks))
+
+    def _table(self, p: _Prepared, episode_index: int, start: int) -> pa.Table:
+        """Frame table of one episode with its dataset-level indices, in schema order."""
+        T = p.length
+        cols = dict(p.columns)
+        cols["episode_index"] = pa.array(np.full(T, episode_index, dtype=np.int64))
+        cols["index"] = pa.array(np.arange(start, start + T, dtype=np.int64))
+        cols["task_index"] = pa.array(np.full(T, self._task_index(p.task), dtype=np.int64))
+        return pa.Table.from_arrays([cols[f.name] for f in self.schema], schema=self.schema)
+
+    def _full_stats(self, p: _Prepared, table: pa.Table) -> dict[str, dict[str, np.ndarray]]:
+        stats = dict(p.stats)
+        for key in ("episode_index", "index", "task_index"):
+            stats[key] = _vector_stats(table.column(key).to_numpy())
+        return {k: stats[k] for k in self.features}
+
+    def _record(self, p: _Prepared, stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+        episode = {"episode_index": len(self._state.episodes), "tasks": [p.task], "length": p.length}
+        self._state.episodes.append(episode)
+        self._state.episode_stats.append(stats)
+        self._state.total_frames += p.length
+        return episode
+
+    def _info_base(self) -> dict[str, Any]:
+        return {
+            "codebase_version": self.spec.version,
+            "robot_type": self.spec.robot_type,
+            "total_episodes": self.total_episodes,
+            "total_frames": self.total_frames,
+            "total_tasks": len(self._state.tasks),
+        }
+
+    def _write_info(self) -> None:
+        n, spec = self.total_episodes, self.spec
+        info = self._info_base()
+        if spec.version == "v2.1":
+            info |= {
+                "total_videos": 0,
+                "total_chunks": -(-n // spec.chunks_size),
+                "chunks_size": spec.chunks_size,
+                "fps": spec.fps,
+                "splits": {"train": f"0:{n}"} if n else {},
+                "data_path": V21_DATA_PATH,
+            }
+        else:
+            info |= {
+                "chunks_size": spec.chunks_size,
+                "data_files_size_in_mb": 100,
+                "video_files_size_in_mb": 500,
+                "fps": spec.fps,
+                "splits": {"train": f"0:{n}"} if n else {},
+                "data_path": V30_DATA_PATH,
+            }
+        info |= {"video_path": None, "features": self.features}
+        if spec.source_prefix is not None:
+            info["datafarm_source"] = spec.source_prefix
+        _atomic_bytes(self.root / "meta" / "info.json", _json(info))
+
+    # ----- v2.1: one parquet file per episode, jsonl metadata
+
+    def _commit_v21(self, prepared: Sequence[_Prepared]) -> list[int]:
+        indices = []
+        for p in prepared:
+            index = len(self._state.episodes)
+            table = self._table(p, index, self.total_frames)
+            rel = V21_DATA_PATH.format(episode_chunk=index // self.spec.chunks_size, episode_index=index)
+            _atomic_table(self.root / rel, table)
+            self._record(p, self._full_stats(p, table))
+            indices.append(index)
+        st, meta = self._state, self.root / "meta"
+        stats_rows = [
+            {"episode_index": i, "stats": _jsonable_stats(s)} for i, s in enumerate(st.episode_stats)
+        ]
+        _atomic_bytes(meta / "episodes_stats.jsonl", _jsonl(stats_rows))
+        _atomic_bytes(meta / "episodes.jsonl", _jsonl(st.episodes))
+        tasks = [{"task_index": i, "task": t} for t, i in st.tasks.items()]
+        _atomic_bytes(meta / "tasks.jsonl", _jsonl(tasks))
+        self._write_info()
+        return indices
+
+    # ----- v3.0: many episodes per parquet file, parquet metadata
+
+    def _next_file(self) -> None:
+        chunk, file = self._state.file_key
+        self._state.file_key = (chunk + 1, 0) if file == self.spec.chunks_size - 1 else (chunk, file + 1)
+        self._state.file_tables, self._state.file_rows = [], []
+
+    def _episode_row(self, episode: dict[str, Any], p: _Prepared, stats: dict[str, Any]) -> dict[str, Any]:
+        chunk, file = self._state.file_key
+        row: dict[str, Any] = {
+            "episode_index": episode["episode_index"],
+            "tasks": episode["tasks"],
+            "length": p.length,
+            "data/chunk_index": chunk,
+            "data/file_index": file,
+            "dataset_from_index": self.total_frames - p.length,
+            "dataset_to_index": self.total_frames,
+            "meta/episodes/chunk_index": chunk,
+            "meta/episodes/file_index": file,
+        }
+        for key, st in _jsonable_stats(stats).items():
+            for name in STAT_KEYS:
+                row[f"stats/{key}/{name}"] = st[name]
+        return row
+
+    def _write_v30_file(self) -> None:
+        chunk, file = self._state.file_key
+        data = pa.concat_tables(self._state.file_tables)
+        _atomic_table(self.root / V30_DATA_PATH.format(chunk_index=chunk, file_index=file), data)
+        rows = pa.Table.from_pylist(self._state.file_rows)
+        _atomic_table(self.root / V30_EPISODES_PATH.format(chunk_index=chunk, file_index=file), rows)
+
+    def _commit_v30(self, prepared: Sequence[_Prepared]) -> list[int]:
+        indices, touched = [], False
+        for p in prepared:
+            if len(self._state.file_tables) == self.spec.episodes_per_file:
+                if touched:  # the full file is final: write it once more, then open the next one
+                    self._write_v30_file()
+                self._next_file()
+            touched = True
+            index = len(self._state.episodes)
+            table = self._table(p, index, self.total_frames)
+            stats = self._full_stats(p, table)
+            episode = self._record(p, stats)
+            self._state.file_tables.append(table)
+            self._state.file_rows.append(self._episode_row(episode, p, stats))
+            indices.append(index)
+        self._write_v30_file()
+        _atomic_table(self.root / "meta" / "tasks.parquet", _tasks_table(self._state.tasks))
+        total = aggregate_stats(self._state.episode_stats)
+        _atomic_bytes(self.root / "meta" / "stats.json", _json(_jsonable_stats(total)))
+        self._write_info()
+        return indices
+
+
+def _tasks_table(tasks: Mapping[str, int]) -> pa.Table:
+    """meta/tasks.parquet as pandas writes a DataFrame {task_index} indexed by "task"."""
+    names = list(tasks)
+    table = pa.table({"task_index": pa.array([tasks[t] for t in names], pa.int64()), "task": pa.array(names)})
+    pandas_meta = {
+        "index_columns": ["task"],
+        "column_indexes": [
+            {
+                "name": None,
+                "field_name": None,
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": {"encoding": "UTF-8"},
+            }
+        ],
+        "columns": [
+            {
+                "name": "task_index",
+                "field_name": "task_index",
+                "pandas_type": "int64",
+                "numpy_type": "int64",
+                "metadata": None,
+            },
+            {
+                "name": "task",
+                "field_name": "task",
+                "pandas_type": "unicode",
+                "numpy_type": "object",
+                "metadata": None,
+            },
+        ],
+        "creator": {"library": "pyarrow", "version": pa.__version__},
+        "pandas_version": "2.2.3",
+    }
+    return table.replace_schema_metadata({b"pandas": json.dumps(pandas_meta).encode()})
+
+
+__all__ = [
+    "IMAGE_KEYS",
+    "IMAGE_SHAPE",
+    "V21_DATA_PATH",
+    "V30_DATA_PATH",
+    "V30_EPISODES_PATH",
+    "DatasetSpec",
+    "LeRobotWriter",
+    "aggregate_stats",
+    "features_of",
+    "frame_schema",
+]
