@@ -1,0 +1,283 @@
+"""Executing timed plans in MuJoCo: tracking, 15 Hz recording, a real pick scored by the rubric,
+and the execution failures (not grasped, dropped, collision, tracking)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from datafarm.errors import InputError
+from datafarm.export.lerobot import IMAGE_KEYS, DatasetSpec, LeRobotWriter
+from datafarm.robot import HOME, fk, ik
+from datafarm.sim.execute import (
+    ArmSegment,
+    ExecutionConfig,
+    GripperStep,
+    TimedPlan,
+    execute,
+    min_jerk_segment,
+)
+from datafarm.sim.objects import PlushToy, get_kind
+from datafarm.sim.recorder import RecorderConfig, joint_velocity_actions
+from datafarm.sim.station import PAD_LENGTH, ObjectPlacement, Station, pad_tip_depth
+from datafarm.tasks.rubric import score
+from datafarm.tasks.scenes import sample_scene
+
+NO_IMAGES = RecorderConfig(images=False)
+Q_NEAR = HOME + np.array([0.25, 0.15, -0.2, 0.25, 0.2, -0.15, 0.4])
+PICK = "pink_plush"
+LIFT = 0.12
+
+
+def _nearest_ik(T_base_tcp: np.ndarray, q_ref: np.ndarray) -> np.ndarray:
+    q, valid = ik(torch.as_tensor(T_base_tcp, dtype=torch.float64), num=12)
+    q, valid = q.numpy(), valid.numpy()
+    assert valid.any(), f"no IK solution at {T_base_tcp[:3, 3]}"
+    return q[int(np.argmin(np.linalg.norm(q - q_ref, axis=1) + np.where(valid, 0.0, np.inf)))]
+
+
+def _top_down_grasp(station: Station, name: str) -> np.ndarray:
+    """T_world_tcp (4, 4) pinching toy `name` across its body from above (closing axis = its y)."""
+    kind = get_kind(name)
+    assert isinstance(kind, PlushToy)
+    T_obj = station.T_world_object(name)
+    y = T_obj[:3, 1] * np.array([1.0, 1.0, 0.0])
+    y /= np.linalg.norm(y)
+    z = np.array([0.0, 0.0, -1.0])
+    T = np.eye(4)
+    T[:3, :3] = np.stack([np.cross(y, z), y, z], axis=1)
+    tip = max(0.003, kind.grasp_z - PAD_LENGTH / 2.0)  # pad tips 3 mm or more above the table
+    T[:3, 3] = T_obj[:3, 3] + np.array([0.0, 0.0, tip + pad_tip_depth(kind.grasp_width)])
+    return T
+
+
+@pytest.fixture(scope="module")
+def plate_station() -> Station:
+    return Station(sample_scene("plate", 3).objects)
+
+
+@pytest.fixture(scope="module")
+def pick_configs(plate_station: Station) -> tuple[np.ndarray, np.ndarray]:
+    """(q_above, q_grasp) for a top-down grasp of PICK, LIFT above and at the grasp."""
+    torch.set_num_threads(1)
+    plate_station.reset()
+    T_grasp = _top_down_grasp(plate_station, PICK)
+    T_above = T_grasp.copy()
+    T_above[2, 3] += LIFT
+    q_above = _nearest_ik(T_above, HOME)
+    return q_above, _nearest_ik(T_grasp, q_above)
+
+
+def test_short_plan_tracks_and_records_at_15hz() -> None:
+    station = Station([ObjectPlacement.on_table("brown_plush", 0.55, 0.30, 0.0)])
+    plan = TimedPlan(
+        (
+            min_jerk_segment(HOME, Q_NEAR, 1.5, "approach"),
+            GripperStep(1.0, 0.6, "close"),
+            GripperStep(0.0, 0.6, "open"),
+            min_jerk_segment(Q_NEAR, HOME, 1.5, "retreat"),
+        )
+    )
+    cfg = ExecutionConfig(final_hold=0.4)
+    result = execute(station, plan, "wave", "test:ep0", cfg, NO_IMAGES)
+    assert result.ok, result.failure
+    assert result.tracking_error.shape == (4,) and np.all(result.tracking_error < 0.01)
+    assert result.sim_seconds == pytest.approx(plan.duration + cfg.final_hold, abs=0.003)
+    rec = result.recording
+    ep = rec.episode
+    T = math.floor(result.sim_seconds * 15 + 1e-9) + 1
+    assert rec.num_frames == T == 70 and rec.images is None
+    assert ep.joint_position.shape == (T, 7) and ep.gripper_position.shape == (T,)
+    assert ep.cartesian_position is not None and ep.cartesian_position.shape == (T, 6)
+    assert ep.actions is not None and ep.actions.shape == (T, 8)
+    assert ep.joint_position.dtype == np.float64 and ep.instruction == "wave" and ep.source == "test:ep0"
+    np.testing.assert_allclose(ep.timestamp, np.arange(T) / 15.0)
+    assert np.max(np.abs(rec.sim_time - ep.timestamp)) <= station.model.opt.timestep / 2 + 1e-9
+    # The arm went to Q_NEAR and came back.
+    np.testing.assert_allclose(ep.joint_position[0], HOME, atol=2e-3)
+    np.testing.assert_allclose(ep.joint_position[-1], HOME, atol=2e-3)
+    assert np.max(np.abs(ep.joint_position - HOME).max(axis=1)) == pytest.approx(0.4, abs=0.01)
+    # Gripper: commanded 0 -> 1 -> 0; the measured position follows.
+    t_close, t_open = 1.5, 2.1
+    cmd = ep.actions[:, 7]
+    np.testing.assert_array_equal(cmd, ((ep.timestamp > t_close) & (ep.timestamp <= t_open + 1e-6)) * 1.0)
+    assert ep.gripper_position[int(t_open * 15)] > 0.9  # the last frame before the open command
+    assert ep.gripper_position[0] < 0.02 and ep.gripper_position[-1] < 0.05
+
+
+def test_actions_follow_droid_conventions() -> None:
+    station = Station()
+    plan = TimedPlan(
+        (min_jerk_segment(HOME, Q_NEAR, 1.0, "fast"), min_jerk_segment(Q_NEAR, HOME, 1.0, "back"))
+    )
+    rec = execute(station, plan, config=ExecutionConfig(final_hold=0.0), recorder=NO_IMAGES).recording
+    q, actions = rec.episode.joint_position, rec.episode.actions
+    assert actions is not None
+    expected = np.clip((q[1:] - q[:-1]) / 0.2, -1.0, 1.0)
+    np.testing.assert_allclose(actions[:-1, :7], expected, atol=1e-12)
+    np.testing.assert_allclose(actions[-1, :7], expected[-1])
+    np.testing.assert_allclose(rec.action_joint_position[:-1], q[1:])
+    assert np.all(np.abs(actions[:, :7]) <= 1.0)
+    # Cartesian pose = forward kinematics of the measured joints (TCP xyz, extrinsic xyz Euler).
+    cart = rec.episode.cartesian_position
+    assert cart is not None
+    T_fk = fk(torch.as_tensor(q.copy())).numpy()  # (T, 4, 4)
+    np.testing.assert_allclose(cart[:, :3], T_fk[:, :3, 3], atol=1e-6)
+    roll, pitch, yaw = cart[10, 3:]
+    Rx = np.array([[1, 0, 0], [0, math.cos(roll), -math.sin(roll)], [0, math.sin(roll), math.cos(roll)]])
+    Ry = np.array([[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0], [-math.sin(pitch), 0, math.cos(pitch)]])
+    Rz = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0], [0, 0, 1]])
+    np.testing.assert_allclose(Rz @ Ry @ Rx, T_fk[10, :3, :3], atol=1e-6)
+
+
+def test_joint_velocity_actions_clip() -> None:
+    q = np.zeros((4, 7))
+    q[1, 0], q[2, 0], q[3, 0] = 0.1, 0.6, 0.5  # steps of 0.1, 0.5, -0.1 rad
+    a = joint_velocity_actions(q)
+    np.testing.assert_allclose(a[:, 0], [0.5, 1.0, -0.5, -0.5])
+    assert np.all(a[:, 1:] == 0.0)
+    assert joint_velocity_actions(np.ones((1, 7))).shape == (1, 7)
+
+
+def test_recording_with_images_writes_a_lerobot_episode(tmp_path: Path) -> None:
+    station = Station([ObjectPlacement.on_table("banana", 0.5, 0.0, 0.3)])
+    plan = TimedPlan((min_jerk_segment(HOME, Q_NEAR, 0.6, "approach"),))
+    result = execute(station, plan, "look", "test:img", ExecutionConfig(final_hold=0.0))
+    rec = result.recording
+    assert rec.images is not None and set(rec.images) == set(IMAGE_KEYS)
+    for key, img in rec.images.items():
+        assert img.shape == (rec.num_frames, 180, 320, 3) and img.dtype == np.uint8, key
+        assert img.std() > 5.0, f"{key} looks blank"
+    wrist = rec.images["wrist_image_left"]
+    assert np.abs(wrist[0].astype(int) - wrist[-1].astype(int)).mean() > 2.0, "the wrist view moved"
+    assert 0.0 < result.render_seconds < result.capture_seconds < result.wall_seconds
+    writer = LeRobotWriter(tmp_path / "ds", DatasetSpec(image_keys=IMAGE_KEYS, cartesian=True))
+    writer.add_episode(rec.episode, rec.images)
+    table = pq.read_table(tmp_path / "ds" / "data" / "chunk-000" / "episode_000000.parquet")
+    assert table.num_rows == rec.num_frames == 10
+    assert {"exterior_image_1_left", "wrist_image_left", "actions", "cartesian_position"} <= set(
+        table.column_names
+    )
+
+
+def _pick_plan(
+    q_above: np.ndarray, q_grasp: np.ndarray, close_holding: str | None, lift_holding: str | None
+) -> TimedPlan:
+    return TimedPlan(
+        (
+            min_jerk_segment(HOME, q_above, 2.0, "approach"),
+            min_jerk_segment(q_above, q_grasp, 1.2, "approach"),
+            GripperStep(1.0, 0.8, "close", holding=close_holding),
+            min_jerk_segment(q_grasp, q_above, 1.5, "lift", holding=lift_holding),
+        )
+    )
+
+
+def test_scripted_pick_lifts_the_toy(
+    plate_station: Station, pick_configs: tuple[np.ndarray, np.ndarray]
+) -> None:
+    q_above, q_grasp = pick_configs
+    result = execute(plate_station, _pick_plan(q_above, q_grasp, PICK, PICK), "pick", recorder=NO_IMAGES)
+    assert result.ok, result.failure
+    tr = result.recording.trace
+    i = tr.index(PICK)
+    rise = tr.lowest_z[-1, i] - tr.lowest_z[0, i]
+    assert rise == pytest.approx(LIFT, abs=0.025), "the toy rose with the gripper"
+    assert tr.held[-1, i] and not tr.held[0, i] and not tr.on_table[-1, i]
+    assert result.recording.episode.gripper_position[-1] < 0.95, "the fingers stopped on the toy"
+    subgoals = score("plate", tr).subgoals
+    assert subgoals["pink_toy_lifted"]
+    assert not subgoals["blue_toy_lifted"] and not subgoals["brown_toy_lifted"]
+    assert not subgoals["pink_toy_on_plate"]
+
+
+def test_closing_on_nothing_is_detected(
+    plate_station: Station, pick_configs: tuple[np.ndarray, np.ndarray]
+) -> None:
+    q_above, _ = pick_configs
+    # Close LIFT above the toy, expecting to hold it.
+    plan = TimedPlan(
+        (min_jerk_segment(HOME, q_above, 2.0, "approach"), GripperStep(1.0, 0.8, "close", holding=PICK))
+    )
+    result = execute(plate_station, plan, recorder=NO_IMAGES)
+    assert result.failure is not None and result.failure.kind == "not_grasped"
+    assert result.failure.reason.startswith("execution failure: not_grasped: pink_plush")
+    assert result.failure.step == 1
+    assert result.recording.episode.gripper_position[-1] > 0.95, "the fingers closed all the way"
+
+
+def test_lifting_an_object_that_is_not_held_is_a_drop(
+    plate_station: Station, pick_configs: tuple[np.ndarray, np.ndarray]
+) -> None:
+    q_above, q_grasp = pick_configs
+    # The grasp pose 6 cm to the side of the toy: the fingers close on air, then the lift expects the toy.
+    T_miss = fk(torch.as_tensor(q_grasp)).numpy()
+    T_miss[:3, 3] += np.array([0.0, 0.0, 0.06])
+    q_miss = _nearest_ik(T_miss, q_grasp)
+    plan = TimedPlan(
+        (
+            min_jerk_segment(HOME, q_above, 2.0, "approach"),
+            min_jerk_segment(q_above, q_miss, 1.0, "approach"),
+            GripperStep(1.0, 0.8, "close"),
+            min_jerk_segment(q_miss, q_above, 1.0, "lift", holding=PICK),
+        )
+    )
+    result = execute(plate_station, plan, recorder=NO_IMAGES)
+    assert result.failure is not None and result.failure.kind == "dropped", result.failure
+    assert result.failure.step == 3 and "pink_plush is no longer in the gripper" in result.failure.reason
+    assert result.failure.time < 3.8 + 0.1, "detected at the start of the lift (t = 3.8 s)"
+
+
+def test_pushing_into_the_table_is_a_collision(pick_configs: tuple[np.ndarray, np.ndarray]) -> None:
+    station = Station()
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    T[:3, 3] = [0.5, -0.1, 0.10]
+    q_above = _nearest_ik(T, HOME)
+    T[2, 3] = -0.03  # the TCP 3 cm below the table top: the pads hit the table
+    q_below = _nearest_ik(T, q_above)
+    plan = TimedPlan(
+        (min_jerk_segment(HOME, q_above, 1.5, "approach"), min_jerk_segment(q_above, q_below, 1.5, "place"))
+    )
+    result = execute(station, plan, recorder=NO_IMAGES)
+    assert result.failure is not None and result.failure.kind == "collision", result.failure
+    assert "table" in result.failure.message and result.failure.step == 1
+    # A tight tracking threshold turns the same plan's first segment into a tracking failure.
+    tight = execute(station, plan, config=ExecutionConfig(tracking_error_max=1e-4), recorder=NO_IMAGES)
+    assert tight.failure is not None and tight.failure.kind == "tracking" and tight.failure.step == 0
+
+
+def test_plan_validation() -> None:
+    seg = min_jerk_segment(HOME, Q_NEAR, 1.0)
+    with pytest.raises(InputError, match=r"starts 0\.4000 rad from the end of step 0"):
+        TimedPlan((seg, GripperStep(1.0), min_jerk_segment(HOME, Q_NEAR, 1.0, "again")))
+    with pytest.raises(InputError, match="at least one ArmSegment"):
+        TimedPlan((GripperStep(1.0),))
+    with pytest.raises(InputError, match="t must start at 0"):
+        ArmSegment(np.array([0.1, 0.5]), np.stack([HOME, HOME]))
+    bad = np.stack([HOME, HOME])
+    bad[1, 3] = 0.5
+    with pytest.raises(InputError, match=r"q\[1, joint 4\]"):
+        ArmSegment(np.array([0.0, 0.5]), bad)
+    with pytest.raises(InputError, match="position must be in"):
+        GripperStep(1.5)
+    with pytest.raises(InputError, match="'ghost', not an object"):
+        execute(
+            Station(), TimedPlan((ArmSegment(np.array([0.0, 0.5]), np.stack([HOME, HOME]), holding="ghost"),))
+        )
+    # The Hermite reference passes through the knots with the given velocities.
+    q, qd = seg.reference(seg.t[[0, 50, -1]])
+    np.testing.assert_allclose(q, seg.q[[0, 50, -1]], atol=1e-12)
+    assert seg.qd is not None
+    np.testing.assert_allclose(qd, seg.qd[[0, 50, -1]], atol=1e-9)
+    # Without velocities they are finite differences: two knots give the straight line.
+    line = ArmSegment(np.array([0.0, 2.0]), np.stack([HOME, Q_NEAR]))
+    q_mid, qd_mid = line.reference(np.array([1.0, 5.0]))
+    np.testing.assert_allclose(q_mid[0], (HOME + Q_NEAR) / 2, atol=1e-12)
+    np.testing.assert_allclose(q_mid[1], Q_NEAR, atol=1e-12)  # clamped to the end
+    np.testing.assert_allclose(qd_mid[0], (Q_NEAR - HOME) / 2, atol=1e-12)
