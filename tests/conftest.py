@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import datafarm  # noqa: F401  (first: it selects MuJoCo's offscreen GL backend before mujoco loads)
+
+# isort: split
 import mujoco
 import numpy as np
 import pytest

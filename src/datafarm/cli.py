@@ -93,6 +93,29 @@ def scene(
     typer.echo(f"{spec.task} seed {spec.seed}: {spec.instruction!r} -> {path}")
 
 
+@app.command("fit")
+def fit(
+    reference: str = typer.Option(..., "--reference", help="Reference dataset (LeRobot v2.1/v3.0 or RLDS)."),
+    out: str = typer.Option(..., "--out", help="ReferenceModel bundle folder to write."),
+    schedule: str = typer.Option("demo", "--schedule", help="Encoder schedule: paper (60 x 800) or demo."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the split, the GMM, the encoder and the latent fit."),
+    max_episodes: int | None = typer.Option(None, "--max-episodes", min=3, help="Read at most N episodes."),
+    skip_invalid: bool = typer.Option(False, "--skip-invalid", help="Skip (and count) invalid episodes."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a bundle already at --out."),
+) -> None:
+    """Fit the reference models (p_conf, E_phi, N(mu, Sigma)) and save a ReferenceModel bundle."""
+    from datafarm.reference.fit import SCHEDULES, fit_reference
+
+    if schedule not in SCHEDULES:
+        from datafarm.errors import InputError
+
+        raise InputError(f"--schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
+    fit_reference(
+        reference, out, schedule, seed, max_episodes,  # type: ignore[arg-type]
+        skip_invalid=skip_invalid, overwrite=overwrite,
+    )  # fmt: skip
+
+
 def run() -> None:
     """Console-script entry point: run the app, turning DatafarmError into one line and exit 2."""
     try:
