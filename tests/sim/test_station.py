@@ -97,8 +97,10 @@ def test_tile_and_save_png(tmp_path) -> None:
     assert [p.name for p in tmp_path.iterdir()] == ["views.png"]  # no temporary left behind
     with pytest.raises(InputError, match="image 1"):
         tile([a, b[:, :, :2]])
-    with pytest.raises(InputError, match="does not exist"):
-        save_png(tiled, tmp_path / "missing" / "x.png")
+    assert save_png(tiled, tmp_path / "new" / "x.png").is_file()  # missing folders are created
+    (tmp_path / "a_file").write_text("")
+    with pytest.raises(InputError, match="cannot create folder"):
+        save_png(tiled, tmp_path / "a_file" / "x.png")
 
 
 def test_station_views_png(scenes: dict[str, Station], tmp_path) -> None:

@@ -426,7 +426,7 @@ CATALOG: dict[str, ObjectKind] = {
             body_half_length=0.017,
             head_radius=0.025,
         ),
-        Banana("banana", rgba=(0.95, 0.82, 0.20, 1.0), mass=0.12, friction=(0.8, 0.01, 0.001)),
+        Banana("banana", rgba=(0.95, 0.82, 0.20, 1.0), mass=0.12, friction=(0.8, 0.01, 0.001), length=0.16),
         RoundContainer(
             "plate",
             rgba=(0.93, 0.93, 0.90, 1.0),
@@ -448,12 +448,13 @@ CATALOG: dict[str, ObjectKind] = {
             wall_thickness=0.006,
             floor_thickness=0.008,
         ),
+        # The food bowl is a wide fruit bowl: a banana (about 0.2 m tip to tip) lies flat in it.
         RoundContainer(
             "green_bowl",
             rgba=(0.20, 0.65, 0.25, 1.0),
-            mass=0.15,
+            mass=0.2,
             friction=(0.7, 0.005, 0.0001),
-            radius=0.09,
+            radius=0.125,
             wall_height=0.065,
             wall_thickness=0.006,
             floor_thickness=0.008,

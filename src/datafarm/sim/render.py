@@ -98,8 +98,10 @@ def tile(images: Sequence[np.ndarray], gap: int = 4) -> np.ndarray:
 def save_png(image: np.ndarray, path: str | os.PathLike[str]) -> Path:
     """Write an (H, W, 3) uint8 image to `path` atomically (temporary name, then rename)."""
     out = Path(path)
-    if not out.parent.is_dir():
-        raise InputError(f"cannot write {out}: folder {out.parent} does not exist")
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot write {out}: cannot create folder {out.parent}: {exc}") from exc
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
         Image.fromarray(image).save(tmp, format="PNG")
