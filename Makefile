@@ -10,9 +10,11 @@ setup: $(VENV)/.datafarm-installed
 $(VENV)/.datafarm-installed: pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
-## The main job on the built-in default data.
+## The main job on the built-in default data (for now: the three task scenes, three cameras each).
 demo: setup
-	$(BIN)/datafarm demo --out runs/demo
+	for task in plate tray sort; do \
+		$(BIN)/datafarm scene --task $$task --seed 0 --out runs/demo/scene_$$task.png || exit 1; \
+	done
 
 ## Lint, type check and the whole test suite (slow tests included); CI runs this.
 test: setup lint
