@@ -57,7 +57,11 @@ def main(argv: list[str] | None = None) -> int:
             continue
         results[name] = {**figures, "wall_s": time.perf_counter() - start}
     payload = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": sys.version.split()[0]},
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "python": sys.version.split()[0],
+        },
         "quick": args.quick,
         "results": results,
         "failed": failed,

@@ -16,7 +16,7 @@ def test_joint_ranges_match_datasheet(robot_model: mujoco.MjModel) -> None:
 
 
 def test_home_is_inside_limits_and_above_table(robot_model: mujoco.MjModel) -> None:
-    assert np.all(HOME > LIMITS.q_min) and np.all(HOME < LIMITS.q_max)
+    assert np.all(LIMITS.q_min < HOME) and np.all(HOME < LIMITS.q_max)
     data = mujoco.MjData(robot_model)
     data.qpos[arm_qpos_indices(robot_model)] = HOME
     mujoco.mj_forward(robot_model, data)

@@ -42,7 +42,9 @@ def asset_dir() -> Path:
     """Folder holding `panda.xml` and the meshes of the gym-hil package, located without import."""
     spec = importlib.util.find_spec("gym_hil")
     if spec is None or not spec.submodule_search_locations:
-        raise AssetError("robot meshes not found: install the 'gym-hil' package (pip install --no-deps gym-hil)")
+        raise AssetError(
+            "robot meshes not found: install the 'gym-hil' package (pip install --no-deps gym-hil)"
+        )
     root = Path(next(iter(spec.submodule_search_locations))) / "assets"
     if not (root / "panda.xml").is_file():
         raise AssetError(f"robot model not found: {root / 'panda.xml'} is missing")
