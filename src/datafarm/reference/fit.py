@@ -1,0 +1,489 @@
+"""Fitting a ReferenceModel from a reference dataset (`datafarm fit`).
+
+`fit_reference` runs the whole reference stage of the paper ("Learning Reference Models"):
+
+1. **Read** the episodes (LeRobot v2.1 / v3.0, DROID's port or ours, or RLDS), validated, and
+   resample them to F = 15 Hz. A SHA-256 content hash of the data actually used (each
+   episode's source id, timestamps, joint and gripper positions as read, in reading order) goes
+   into the provenance.
+2. **Split** the episodes into training and held-out sets by a seeded hash of the episode id
+   (``sha256(f"{seed}:{source}")`` as a number in [0, 1) below ``held_out_fraction`` ->
+   held-out). Unlike a random permutation, an episode's side of the split does not change
+   when more episodes are read (a larger ``max_episodes``). The held-out episodes are used for
+   nothing but the quality figures.
+3. **p_conf**: a GMM (paper: 16 components, full covariance) on the moving frames (joint speed
+   above 0.02 rad/s) of the training episodes.
+4. **E_phi**: the encoder is trained on the training episodes with the ``paper`` schedule
+   (60 epochs x 800 steps) or the short ``demo`` one; `train_encoder` splits off its own
+   validation episodes (from the training set) to keep the best epoch.
+5. **N(mu, Sigma)** on embeddings of planner-length segments, full episodes and crops of the
+   training episodes.
+6. **Held-out figures**: descriptor-prediction R^2 by descriptor group (full episodes and
+   random crops of the held-out episodes, as in training), c_conf percentiles over the moving
+   frames of the held-out episodes (the population p_conf describes), c_traj percentiles over
+   planner-length segments (50-95 frames) of them; and v_grip (`gripper_event_speed`).
+7. **Save** the bundle atomically and print the figures as a table.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, replace
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.table import Table
+
+from datafarm import __version__
+from datafarm.errors import ConfigError, DataError, InputError
+from datafarm.reference.bundle import ReferenceModel, configs_to_dict
+from datafarm.reference.episode import F_HZ, Episode, resample
+from datafarm.reference.gmm import (
+    MOVING_SPEED_THRESHOLD,
+    GaussianMixtureModel,
+    GMMConfig,
+    fit_gmm,
+    gather_moving_frames,
+    joint_speed,
+)
+from datafarm.reference.latent import (
+    LatentConfig,
+    LatentGaussian,
+    TrajectoryCost,
+    c_traj_percentiles,
+    embed_windows,
+    fit_latent,
+)
+from datafarm.reference.readers import read_episodes
+from datafarm.reference.train_encoder import (
+    EncoderTrainConfig,
+    TrainResult,
+    descriptor_r2,
+    sample_crops,
+    train_encoder,
+    window_descriptors,
+)
+from datafarm.trajectory.descriptors import DESCRIPTOR_GROUPS
+
+log = logging.getLogger(__name__)
+
+Schedule = Literal["paper", "demo"]
+SCHEDULES: tuple[str, ...] = ("paper", "demo")
+# The paper's v_grip, measured on DROID; used only when a reference has no gripper events.
+PAPER_V_GRIP = 0.07
+# A gripper step |g[k+1] - g[k]| above this (per 15 Hz frame; full stroke 0..1) is gripper motion.
+GRIPPER_STEP = 0.01
+# A run of gripper motion whose total change is below this is sensor noise, not an event.
+GRIPPER_EVENT_MIN_CHANGE = 0.05
+# The smallest reference that can be split into encoder training, its validation and held-out.
+MIN_EPISODES = 3
+
+
+# ---------------------------------------------------------------- reading
+
+
+@dataclass(frozen=True)
+class ReferenceData:
+    """The episodes of one read, resampled to 15 Hz, and what was read.
+
+    q: per episode (T_i, 7) joint positions at 15 Hz. gripper: per episode (T_i,).
+    sources: episode ids. frames_read: frames as stored (before resampling).
+    content_hash: "sha256:<hex>" of the data used. skipped: skipped episodes by reason.
+    """
+
+    q: list[np.ndarray]
+    gripper: list[np.ndarray]
+    sources: list[str]
+    frames_read: int
+    content_hash: str
+    skipped: dict[str, int]
+    summary: str
+
+    @property
+    def frames(self) -> int:
+        """Frames at 15 Hz."""
+        return int(sum(len(q) for q in self.q))
+
+
+def _hash_episode(h: Any, ep: Episode) -> None:
+    """Feed one episode's id and arrays (float64, little-endian, C order) into hash h."""
+    h.update(ep.source.encode() + b"\0")
+    for arr in (ep.timestamp, ep.joint_position, ep.gripper_position):
+        h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
+
+
+def load_reference(
+    reference_dir: str | Path,
+    max_episodes: int | None = None,
+    skip_invalid: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> ReferenceData:
+    """Stream, validate, hash and resample (to 15 Hz) the episodes of a reference dataset.
+
+    Only the joint and gripper positions are kept in memory. ``progress`` is called with the
+    number of episodes read so far.
+    """
+    stream = read_episodes(reference_dir, skip_invalid=skip_invalid, max_episodes=max_episodes)
+    h = hashlib.sha256()
+    qs, grips, sources = [], [], []
+    for ep in stream:
+        _hash_episode(h, ep)
+        ep15 = resample(ep, F_HZ)
+        qs.append(np.array(ep15.joint_position))
+        grips.append(np.array(ep15.gripper_position))
+        sources.append(ep.source)
+        if progress is not None:
+            progress(len(sources))
+    report = stream.report
+    if len(sources) < MIN_EPISODES:
+        raise DataError(
+            f"{reference_dir}: {len(sources)} usable episodes ({report.summary()}); fitting needs at "
+            f"least {MIN_EPISODES} (training, encoder validation and held-out)"
+        )
+    if len(set(sources)) != len(sources):
+        raise DataError(f"{reference_dir}: duplicate episode ids; the held-out split needs unique ids")
+    return ReferenceData(
+        q=qs,
+        gripper=grips,
+        sources=sources,
+        frames_read=report.frames,
+        content_hash=f"sha256:{h.hexdigest()}",
+        skipped=dict(report.counts),
+        summary=report.summary(),
+    )
+
+
+# ---------------------------------------------------------------- the split
+
+
+def split_by_id(sources: list[str], held_out_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train indices, held-out indices) of episodes by a seeded hash of their ids.
+
+    Episode i is held out when ``sha256(f"{seed}:{sources[i]}")``, read as a number in [0, 1),
+    is below ``held_out_fraction``. Both sets are kept non-empty (the episode with the
+    smallest / largest hash moves over if one would be empty); needs at least 2 episodes.
+    """
+    if not 0 < held_out_fraction < 1:
+        raise ConfigError(f"held_out_fraction must be in (0, 1), got {held_out_fraction}")
+    if len(sources) < 2:
+        raise InputError(f"the split needs at least 2 episodes, got {len(sources)}")
+    u = np.array(
+        [int(hashlib.sha256(f"{seed}:{s}".encode()).hexdigest()[:16], 16) / 2.0**64 for s in sources]
+    )
+    held = u < held_out_fraction
+    if not held.any():
+        held[int(np.argmin(u))] = True
+    if held.all():
+        held[int(np.argmax(u))] = False
+    return np.flatnonzero(~held), np.flatnonzero(held)
+
+
+# ---------------------------------------------------------------- v_grip
+
+
+def gripper_events(
+    g: np.ndarray, step: float = GRIPPER_STEP, min_change: float = GRIPPER_EVENT_MIN_CHANGE
+) -> np.ndarray:
+    """Gripper events of one episode's gripper position g: (T,) at 15 Hz -> (E, 2) int frames.
+
+    An event is a maximal run of gripper motion (steps |g[k+1] - g[k]| > ``step``; runs one
+    still step apart are merged) with a total change of at least ``min_change``. Row e holds
+    (the last frame before the gripper starts moving, the first frame after it stops).
+    """
+    moving = np.abs(np.diff(np.asarray(g, dtype=np.float64))) > step  # (T - 1,) step k: frame k -> k + 1
+    idx = np.flatnonzero(moving)
+    if len(idx) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    breaks = np.flatnonzero(np.diff(idx) > 2)  # a gap of >= 2 still steps starts a new event
+    starts = idx[np.r_[0, breaks + 1]]
+    ends = idx[np.r_[breaks, len(idx) - 1]] + 1  # first frame after the last moving step
+    change = np.abs(np.asarray(g)[ends] - np.asarray(g)[starts])
+    keep = change >= min_change
+    return np.stack([starts[keep], ends[keep]], axis=1).astype(np.int64)
+
+
+def gripper_event_speed(
+    q: Iterable[np.ndarray], gripper: Iterable[np.ndarray], fs: float = F_HZ
+) -> tuple[float, int, int]:
+    """v_grip: the mean joint speed ||dq/dt||_2 (rad/s) at the frames immediately before and
+    after gripper events (see `gripper_events`), over episodes q (T_i, 7), gripper (T_i,) at fs.
+
+    Returns (v_grip, number of frames averaged, number of events). The paper measures
+    0.07 rad/s on DROID this way. With no gripper event at all, v_grip is NaN.
+    """
+    speeds: list[np.ndarray] = []
+    n_events = 0
+    for qi, gi in zip(q, gripper, strict=True):
+        events = gripper_events(gi)
+        if len(events):
+            speeds.append(joint_speed(qi, fs)[events.reshape(-1)])
+            n_events += len(events)
+    if not speeds:
+        return float("nan"), 0, 0
+    v = np.concatenate(speeds)
+    return float(v.mean()), int(v.size), n_events
+
+
+# ---------------------------------------------------------------- held-out figures
+
+
+def _percentiles(x: np.ndarray) -> dict[str, float]:
+    p50, p90, p99 = np.percentile(x, [50, 90, 99])
+    return {"p50": float(p50), "p90": float(p90), "p99": float(p99)}
+
+
+def c_conf_percentiles(gmm: GaussianMixtureModel, q: list[np.ndarray], fs: float = F_HZ) -> dict[str, float]:
+    """p50 / p90 / p99 of c_conf over the moving frames of episodes q (T_i, 7) at fs."""
+    frames = gather_moving_frames(q, fs, MOVING_SPEED_THRESHOLD)  # (M, 7)
+    if len(frames) == 0:
+        raise DataError("the held-out episodes have no moving frames; c_conf percentiles need some")
+    with torch.no_grad():
+        c = gmm.c_conf(torch.from_numpy(frames)).numpy()
+    return _percentiles(c)
+
+
+def heldout_descriptor_r2(
+    result: TrainResult, q: list[np.ndarray], config: EncoderTrainConfig, seed: int
+) -> dict[str, float]:
+    """Descriptor-prediction R^2 by group on held-out episodes (full episodes + crops as in
+    training), from the deterministic embedding: g_psi(mu(xi)) against f(xi) normalised."""
+    rng = np.random.default_rng([seed, 21])
+    windows = sample_crops(np.array([len(e) for e in q]), config.crop_spec(), rng)
+    target = result.descriptor_norm.normalise(window_descriptors(q, windows, config.fs))
+    encoder = result.build_encoder()
+    z = embed_windows(encoder, result.channel_stats, q, windows, config.fs, config.eval_batch_size)
+    with torch.no_grad():
+        pred = encoder.predict_descriptors(torch.from_numpy(z).float()).double().numpy()
+    return descriptor_r2(pred, target)
+
+
+def figures_table(metrics: dict[str, Any]) -> Table:
+    """The held-out figures of a bundle's metrics as a rich table."""
+    table = Table(title="ReferenceModel: held-out quality figures", show_lines=False)
+    table.add_column("figure")
+    table.add_column("value", justify="right")
+    for group, r2 in metrics["heldout_r2"].items():
+        table.add_row(f"descriptor R^2, {group}", "n/a" if r2 is None or not np.isfinite(r2) else f"{r2:.3f}")
+    for cost, p in metrics["percentiles"].items():
+        table.add_row(f"{cost} p50 / p90 / p99", f"{p['p50']:.2f} / {p['p90']:.2f} / {p['p99']:.2f}")
+    vg = metrics["v_grip"]
+    table.add_row("v_grip (rad/s)", f"{vg['value']:.3f} ({vg['frames']} frames, {vg['events']} events)")
+    return table
+
+
+# ---------------------------------------------------------------- the fit
+
+
+def schedule_config(schedule: str, seed: int = 0) -> EncoderTrainConfig:
+    """The encoder schedule: ``paper`` (60 x 800 steps) or ``demo`` (short)."""
+    if schedule == "paper":
+        return EncoderTrainConfig(seed=seed)
+    if schedule == "demo":
+        return EncoderTrainConfig.demo(seed=seed)
+    raise ConfigError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+
+
+def _read_with_progress(
+    reference_dir: Path, max_episodes: int | None, skip_invalid: bool, console: Console, show: bool
+) -> ReferenceData:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    columns = (TextColumn("[bold]reading[/] episodes"), BarColumn(), MofNCompleteColumn())
+    with Progress(*columns, console=console, disable=not show) as bar:
+        task = bar.add_task("", total=max_episodes)
+        data = load_reference(
+            reference_dir, max_episodes, skip_invalid, lambda n: bar.update(task, completed=n)
+        )
+    return data
+
+
+@dataclass(frozen=True)
+class _Fitted:
+    gmm: GaussianMixtureModel
+    result: TrainResult
+    latent: LatentGaussian
+    cost: TrajectoryCost
+    moving_frames: int
+
+
+def _fit_models(
+    train_q: list[np.ndarray],
+    gmm_cfg: GMMConfig,
+    enc_cfg: EncoderTrainConfig,
+    latent_cfg: LatentConfig,
+    held_out_fraction: float,
+    show: bool,
+    say: Callable[[str], None],
+) -> _Fitted:
+    """p_conf on moving training frames, E_phi, and N(mu, Sigma) on the training episodes."""
+    t0 = time.perf_counter()
+    moving = gather_moving_frames(train_q, enc_cfg.fs, MOVING_SPEED_THRESHOLD)  # (M, 7)
+    gmm = fit_gmm(moving, gmm_cfg)
+    say(f"p_conf: {gmm_cfg.n_components}-component GMM on {len(moving):,} moving frames "
+        f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    t0 = time.perf_counter()
+    result = train_encoder(train_q, enc_cfg, held_out_fraction=held_out_fraction, progress=show)
+    say(f"E_phi: {enc_cfg.epochs} x {enc_cfg.steps_per_epoch} steps, best epoch {result.best_epoch + 1} "
+        f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
+    t0 = time.perf_counter()
+    encoder = result.build_encoder()
+    latent = fit_latent(encoder, result.channel_stats, train_q, latent_cfg)
+    cost = TrajectoryCost(encoder, result.channel_stats, latent, fs=enc_cfg.fs)
+    say(f"N(mu, Sigma) on {latent.n_samples:,} training windows ({time.perf_counter() - t0:.1f} s)")
+    return _Fitted(gmm, result, latent, cost, len(moving))
+
+
+def _metrics(
+    fitted: _Fitted,
+    held_q: list[np.ndarray],
+    train_q: list[np.ndarray],
+    train_g: list[np.ndarray],
+    enc_cfg: EncoderTrainConfig,
+    latent_cfg: LatentConfig,
+    seed: int,
+) -> dict[str, Any]:
+    """The held-out figures, v_grip and the training history."""
+    v_grip, n_frames, n_events = gripper_event_speed(train_q, train_g, enc_cfg.fs)
+    if n_events == 0:
+        log.warning("no gripper events in the reference; v_grip falls back to the paper's %s", PAPER_V_GRIP)
+    held_moving = gather_moving_frames(held_q, enc_cfg.fs, MOVING_SPEED_THRESHOLD)
+    return {
+        "heldout_r2": heldout_descriptor_r2(fitted.result, held_q, enc_cfg, seed),
+        "percentiles": {
+            "c_conf": c_conf_percentiles(fitted.gmm, held_q, enc_cfg.fs),
+            "c_traj": c_traj_percentiles(fitted.cost, held_q, latent_cfg),
+        },
+        "heldout_gmm_log_likelihood": fitted.gmm.score(held_moving) if len(held_moving) else None,
+        "v_grip": {
+            "value": v_grip if n_events else PAPER_V_GRIP,
+            "measured": n_events > 0,
+            "frames": n_frames,
+            "events": n_events,
+            "definition": "mean ||dq/dt||_2 at the last frame before and the first frame after each "
+            "gripper event (a run of gripper steps > 0.01 per 15 Hz frame, total change >= 0.05), "
+            "over the training episodes",
+        },
+        "encoder_validation_r2": fitted.result.heldout_r2,
+        "encoder_best_epoch": fitted.result.best_epoch,
+        "encoder_history": [asdict(r) for r in fitted.result.history],
+        "descriptor_groups": {g: len(m) for g, m in DESCRIPTOR_GROUPS.items()},
+    }
+
+
+def fit_reference(
+    reference_dir: str | Path,
+    out_dir: str | Path,
+    schedule: Schedule = "demo",
+    seed: int = 0,
+    max_episodes: int | None = None,
+    held_out_fraction: float = 0.1,
+    progress: bool = True,
+    *,
+    skip_invalid: bool = False,
+    overwrite: bool = False,
+    encoder_config: EncoderTrainConfig | None = None,
+    gmm_config: GMMConfig | None = None,
+    latent_config: LatentConfig | None = None,
+) -> ReferenceModel:
+    """Fit p_conf, E_phi and N(mu, Sigma) on a reference dataset and save the bundle at out_dir.
+
+    schedule: the encoder schedule, ``paper`` (60 x 800 steps) or ``demo``; ``encoder_config``
+      replaces it (recorded as schedule "custom"). gmm_config / latent_config default to the
+      paper's. ``seed`` replaces the seed of every config and seeds the held-out split.
+    max_episodes: read at most this many valid episodes. skip_invalid: skip (and count)
+      invalid episodes instead of raising DataError. progress: show progress and print the
+      held-out figures. overwrite: replace an existing bundle at out_dir.
+    See the module docstring for the steps. Returns the saved model.
+    """
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    if out.exists() and not overwrite:
+        raise InputError(f"{out}: already exists (pass --overwrite to replace it)")
+    enc_cfg = replace(encoder_config or schedule_config(schedule, seed), seed=seed)
+    gmm_cfg = replace(gmm_config or GMMConfig(), seed=seed)
+    latent_cfg = replace(latent_config or LatentConfig(crops=enc_cfg.crop_spec()), seed=seed)
+    console = Console(quiet=not progress)
+    data = _read_with_progress(Path(reference_dir), max_episodes, skip_invalid, console, progress)
+    console.print(data.summary)
+    train_idx, held_idx = split_by_id(data.sources, held_out_fraction, seed)
+    train_q = [data.q[i] for i in train_idx]
+    held_q = [data.q[i] for i in held_idx]
+    console.print(f"split: {len(train_idx)} training, {len(held_idx)} held-out episodes")
+    with torch.random.fork_rng(devices=[]):
+        fitted = _fit_models(
+            train_q, gmm_cfg, enc_cfg, latent_cfg, held_out_fraction, progress, console.print
+        )
+    metrics = _metrics(
+        fitted, held_q, train_q, [data.gripper[i] for i in train_idx], enc_cfg, latent_cfg, seed
+    )
+    fit_cfg = {"schedule": "custom" if encoder_config else schedule, "seed": seed,
+               "max_episodes": max_episodes, "held_out_fraction": held_out_fraction,
+               "skip_invalid": skip_invalid, "fs": enc_cfg.fs,
+               "moving_speed_threshold": MOVING_SPEED_THRESHOLD}  # fmt: skip
+    provenance = _provenance(reference_dir, data, train_idx, held_idx, fitted.moving_frames, fit_cfg)
+    provenance["fit_wall_s"] = time.perf_counter() - t_start
+    model = ReferenceModel(
+        fitted.gmm,
+        fitted.result.build_encoder(),
+        fitted.result.channel_stats,
+        fitted.result.descriptor_norm,
+        fitted.latent,
+        configs=configs_to_dict(gmm_cfg, enc_cfg, latent_cfg, fit_cfg),
+        provenance=provenance,
+        metrics=metrics,
+        v_grip=metrics["v_grip"]["value"],
+    )
+    model.save(out, overwrite=overwrite)
+    console.print(figures_table(metrics))
+    console.print(f"saved {out} ({provenance['fit_wall_s']:.1f} s)")
+    return model
+
+
+def _provenance(
+    reference_dir: str | Path,
+    data: ReferenceData,
+    train_idx: np.ndarray,
+    held_idx: np.ndarray,
+    moving_frames: int,
+    fit_cfg: dict[str, Any],
+) -> dict[str, Any]:
+    return {
+        "reference": str(Path(reference_dir).resolve()),
+        "content_hash": data.content_hash,
+        "episodes": len(data.sources),
+        "frames": data.frames_read,
+        "frames_15hz": data.frames,
+        "train_episodes": len(train_idx),
+        "heldout_episodes": len(held_idx),
+        "moving_frames": moving_frames,
+        "skipped": data.skipped,
+        "heldout_sources": [data.sources[i] for i in held_idx],
+        "seed": fit_cfg["seed"],
+        "schedule": fit_cfg["schedule"],
+        "datafarm_version": __version__,
+        "created": datetime.now(UTC).isoformat(timespec="seconds"),
+        "torch_version": torch.__version__,
+    }
+
+
+__all__ = [
+    "PAPER_V_GRIP",
+    "SCHEDULES",
+    "ReferenceData",
+    "c_conf_percentiles",
+    "figures_table",
+    "fit_reference",
+    "gripper_event_speed",
+    "gripper_events",
+    "heldout_descriptor_r2",
+    "load_reference",
+    "schedule_config",
+    "split_by_id",
+]
