@@ -1,0 +1,192 @@
+"""Benchmark: retiming a plan of 6 strokes, batched vs one stroke at a time, and against TOPP-RA.
+
+The plan: 6 smooth joint-space strokes (a minimum-jerk reach plus a side bump, 0.4-1.2 rad
+long) from near the reset posture, first timed the raw planner's way
+(`datafarm.planning.timing.time_scale`: limit-saturating uniform step dilated by TiPToP's 0.2,
+sampled at 0.01 s). Their control-rate samples are the retimer's paths, their raw timing gives
+c_traj before retiming.
+
+1. Seconds per segment of `retime` on all 6 strokes at once (B = 6 x 16 candidates, one c_traj
+   call per iteration) against the same run's baseline of retiming the strokes one at a time
+   (B = 16 per call). Same settings in both (the paper's: 500 iterations; --quick: 10). Also
+   the batched wall time per iteration (selection included, amortised) and the seconds per
+   segment it implies at 500 iterations (an estimate, labelled so, for --quick runs). The
+   float32 encoder's results depend slightly on the batch size, so batched and one-at-a-time
+   durations can differ by a control step or so; the tests check equality in float64.
+2. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
+   both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, and
+   their peak limit ratios at the control timestep.
+
+The cost: ``--model PATH`` loads a `ReferenceModel` bundle; without it a tiny model is trained
+here (the paper's encoder architecture, 20 training steps on 40 synthetic teleoperation
+episodes), so c_traj figures are only indicative. Torch uses 2 intra-op threads (the target
+is stated for 2 cores).
+
+    .venv/bin/python bench/bench_retime.py [--quick] [--model PATH]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+import torch
+
+from datafarm.align.retime import CostModel, RetimeConfig, RetimedStroke, arc_length_path, retime
+from datafarm.planning.timing import time_scale
+from datafarm.reference.latent import LatentConfig, fit_trajectory_cost
+from datafarm.reference.synthetic import synthesize
+from datafarm.reference.train_encoder import EncoderTrainConfig, train_encoder
+from datafarm.robot import HOME, LIMITS
+
+FS = 15.0
+N_STROKES = 6
+
+
+def tiny_cost() -> CostModel:
+    """The paper's encoder trained for 20 steps on 40 synthetic episodes, with its latent Gaussian."""
+    episodes = [ep.joint_position for ep in synthesize(40, seed=0)]
+    cfg = EncoderTrainConfig(
+        epochs=2, steps_per_epoch=10, batch_size=24, lr=3e-3, beta_warmup_epochs=1, crops_per_episode=2,
+        max_window=96, seed=1,
+    )  # fmt: skip
+    result = train_encoder(episodes, cfg, held_out_fraction=0.25, progress=False)
+    cost, _ = fit_trajectory_cost(result, episodes, LatentConfig(segments_per_episode=4))
+    return cost
+
+
+def plan_strokes(seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """6 strokes with the raw planner timing: (paths as 0.01 s samples (n_i, 7), their times (n_i,))."""
+    rng = np.random.default_rng(seed)
+    u = np.linspace(0.0, 1.0, 40)[:, None]
+    paths, times = [], []
+    for _ in range(N_STROKES):
+        reach = rng.normal(size=7)
+        reach *= rng.uniform(0.4, 1.2) / np.linalg.norm(reach)
+        q = HOME + rng.normal(0.0, 0.1, 7) + reach * (10 * u**3 - 15 * u**4 + 6 * u**5)
+        q = q + 0.15 * rng.normal(size=7) * np.sin(np.pi * u)
+        timed = time_scale(q, profile="min_jerk")
+        paths.append(np.array(timed.q))
+        times.append(np.array(timed.t))
+    return paths, times
+
+
+def timed_retime(
+    strokes: list[np.ndarray], model: CostModel, cfg: RetimeConfig, times: list[np.ndarray], batched: bool
+) -> tuple[list[RetimedStroke], float]:
+    """Retimed strokes and the wall time (s): all strokes in one call, or one call per stroke."""
+    t0 = time.perf_counter()
+    if batched:
+        out = retime(strokes, model, cfg, times=times)
+    else:
+        out = [retime([s], model, cfg, times=[t])[0] for s, t in zip(strokes, times, strict=True)]
+    return out, time.perf_counter() - t0
+
+
+def toppra_stroke(path_q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """TOPP-RA on the arc-length polyline's waypoints (spline through them) -> (t (T,), q (T, 7)) at dt."""
+    import toppra as ta  # optional: the benchmark's baseline only
+
+    path = arc_length_path([path_q])
+    n = int(path.n[0])
+    s, q = path.s[0, :n].numpy(), path.q[0, :n].numpy()
+    spline = ta.SplineInterpolator(s, q)
+    constraints = [
+        ta.constraint.JointVelocityConstraint(LIMITS.v_max),
+        ta.constraint.JointAccelerationConstraint(LIMITS.a_max),
+    ]
+    instance = ta.algorithm.TOPPRA(constraints, spline, parametrizer="ParametrizeConstAccel")
+    traj = instance.compute_trajectory(0.0, 0.0)
+    t = np.arange(int(np.floor(traj.duration / dt)) + 1) * dt
+    t = np.append(t, traj.duration) if traj.duration - t[-1] > 1e-9 else t
+    return t, np.asarray(traj(t))
+
+
+def limit_ratio(t: np.ndarray, q: np.ndarray) -> float:
+    """max(|v| / v_max, |a| / a_max) by finite differences on samples (t (T,), q (T, 7))."""
+    dt = np.diff(t)[:, None]
+    v = np.diff(q, axis=0) / dt
+    a = np.diff(v, axis=0) / (0.5 * (dt[1:] + dt[:-1]))
+    return float(max((np.abs(v) / LIMITS.v_max).max(), (np.abs(a) / LIMITS.a_max).max()))
+
+
+@torch.no_grad()
+def c_traj_of(model: CostModel, t: np.ndarray, q: np.ndarray) -> float:
+    return float(model.c_traj(torch.tensor(q)[None], torch.tensor(t)[None])[0])
+
+
+def compare_toppra(
+    model: CostModel, paths: list[np.ndarray], ours: list[RetimedStroke], dt: float
+) -> dict[str, float]:
+    """TOPP-RA vs ours on the same paths and limits: duration ratio, c_traj, limit ratios."""
+    dur, c_top, lim = [], [], []
+    for p, o in zip(paths, ours, strict=True):
+        t, q = toppra_stroke(p, dt)
+        dur.append(t[-1] / o.duration)
+        c_top.append(c_traj_of(model, t, q))
+        lim.append(limit_ratio(t, q))
+    return {
+        "toppra_over_ours_duration_median": float(np.median(dur)),
+        "c_traj_toppra_median": float(np.median(c_top)),
+        "toppra_peak_limit_ratio_max": float(np.max(lim)),
+    }
+
+
+def summary(out: list[RetimedStroke]) -> dict[str, float]:
+    rec = [o.record for o in out]
+    speeds = [v for r in rec for v in (r.v_start, r.v_end)]
+    return {
+        "c_traj_raw_median": float(np.median([r.c_traj_before for r in rec])),
+        "c_traj_retimed_median": float(np.median([r.c_traj_after for r in rec])),
+        "boundary_speed_median": float(np.median(speeds)),
+        "duration_retimed_median_s": float(np.median([r.tau for r in rec])),
+        "rejected_candidates_share": float(np.mean([r.n_rejected / r.n_candidates for r in rec])),
+        "fallback_strokes": float(sum(r.fallback for r in rec)),
+        "retimed_peak_limit_ratio_max": float(max(max(r.v_ratio, r.a_ratio) for r in rec)),
+    }
+
+
+def run(quick: bool = False, model_path: str | None = None) -> dict[str, Any]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        if model_path:
+            from datafarm.reference.bundle import ReferenceModel
+
+            model: CostModel = ReferenceModel.load(model_path)
+        else:
+            model = tiny_cost()
+        cfg = RetimeConfig(iterations=10 if quick else 500)
+        paths, times = plan_strokes()
+        single, t_single = timed_retime(paths, model, cfg, times, batched=False)
+        batched, t_batched = timed_retime(paths, model, cfg, times, batched=True)
+        # Per Adam iteration: the batched run minus the same run with 0 iterations (its fixed costs).
+        _, t_fixed = timed_retime(paths, model, replace(cfg, iterations=0), times, batched=True)
+        per_iter = max(t_batched - t_fixed, 0.0) / cfg.iterations
+        figures: dict[str, Any] = {
+            "iterations": float(cfg.iterations),
+            "s_per_segment_batched": t_batched / N_STROKES,
+            "s_per_segment_one_at_a_time": t_single / N_STROKES,
+            "one_at_a_time_over_batched": t_single / t_batched,
+            "ms_per_iteration_batched": 1e3 * per_iter,
+            "s_fixed_per_plan_batched": t_fixed,
+            "s_per_segment_batched_at_500_iterations_est": (t_fixed + per_iter * 500) / N_STROKES,
+            "batched_vs_single_tau_max_rel_diff": float(
+                max(abs(a.duration - b.duration) / b.duration for a, b in zip(single, batched, strict=True))
+            ),
+            **summary(batched),
+        }
+        figures.update(compare_toppra(model, paths, batched, cfg.control_dt))
+    finally:
+        torch.set_num_threads(threads)
+    for name, value in figures.items():
+        print(f"{name:>36}: {value:,.4f}")
+    return figures
+
+
+if __name__ == "__main__":
+    path_arg = sys.argv[sys.argv.index("--model") + 1] if "--model" in sys.argv else None
+    run(quick="--quick" in sys.argv, model_path=path_arg)

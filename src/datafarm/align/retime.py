@@ -1,0 +1,694 @@
+"""Retiming: the paper's time scaling of fixed paths, optimised against c_traj (paper, "Retiming"
+and appendix "Retiming").
+
+The operator is planner-agnostic: it takes the geometric paths of a plan's strokes as plain
+arrays (a stroke runs from one gripper event to the next) and any object with a
+``c_traj(q (B, T, 7), t (B, T)) -> (B,)`` method (`CostModel`: a `TrajectoryCost` or a
+reference-model bundle), and returns timed trajectories as plain arrays.
+
+**The path** gamma: [0, 1] -> C of one stroke is the polyline through its waypoints in joint
+space, parameterised by normalised arc length: s_i = (cumulative Euclidean joint-space distance
+to waypoint i) / L, with L the total length in rad. Consecutive duplicate waypoints are dropped.
+Then ||gamma'(s)|| = L everywhere, and gamma(s) for any s lies on the polyline. Give dense
+waypoints (e.g. the planner's control-rate samples): a coarse polyline has corners whose
+finite-difference accelerations at the control timestep are large.
+
+**The time scaling** s: [0, tau] -> [0, 1] divides the path into M = 64 equal arc-length
+intervals and gives interval m the duration dt_m = tau alpha_m(theta), with
+alpha = softmax(tanh(theta)) (so the ratio of any two durations is at most e^2). Writing
+tau_0 = 0, tau_m = dt_1 + ... + dt_m, s is the monotone piecewise-cubic Hermite interpolant
+(PCHIP) through the knots (tau_m, m / M). torch has no PCHIP, so it is written here: the knot
+slopes are Fritsch-Carlson's shape-preserving estimates as in scipy's `PchipInterpolator` (a
+weighted harmonic mean of the neighbouring secants inside, a one-sided three-point estimate
+clipped at zero at the ends), and everything is differentiable with respect to theta and tau.
+
+**The objective** of a candidate (theta, tau) is
+
+    c_traj(xi) + lambda_boundary ((v_start - v_grip)^2 + (v_end - v_grip)^2),
+
+where xi samples gamma(s(t)) at the 15 Hz frames t = k / 15 (k = 0 .. floor(15 tau)) and at
+the end tau, and the boundary speeds are the joint-space speed v(t) = ||gamma'(s(t))|| s_dot(t)
+averaged over the first and the last 15 Hz frame interval:
+v_start = 15 L s(1/15), v_end = 15 L (1 - s(tau - 1/15)). That is what a speed measured from
+15 Hz frames next to a gripper event sees (how v_grip = 0.07 rad/s was measured on the
+reference).
+
+**Optimisation**: Adam from `n_candidates` = 16 initial durations per stroke, log-spaced over
+[T0 / spread, T0 spread] around the nominal duration T0 = L / `nominal_speed`, theta = 0
+(constant path speed). The learning rate for tau applies to log tau (so a step changes tau by
+about 3.75 % at most, and tau stays positive); log tau is also clipped to
+[min_duration, max_duration]. All strokes and all candidates form one batch (B = strokes x 16)
+and one c_traj call per iteration.
+
+**Candidate selection**: each candidate's duration is rounded up to whole control steps (a
+uniform slow-down, which only lowers speeds and accelerations), it is sampled at `control_dt`
+and rejected if a finite-difference joint velocity or acceleration exceeds the Franka limits
+(scaled by the config's scales; the stroke's own samples only: a stroke starts and ends at the
+boundary speed, not at rest). Survivors are sampled at exactly 15 Hz and ranked by c_traj; the
+lowest is returned. If none survives, the candidate of lowest c_traj is slowed down uniformly
+(tau multiplied by max(velocity ratio, sqrt(acceleration ratio)) times `fallback_growth`) until
+it satisfies the limits, so a limit-violating trajectory is never returned.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Any, NamedTuple, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from datafarm.errors import ConfigError, InputError, PlanningError
+from datafarm.robot.limits import LIMITS, JointLimits
+
+F_HZ = 15.0
+DEFAULT_V_GRIP = 0.07  # rad/s, the paper's mean joint speed next to gripper events in DROID
+TIME_TOL = 1e-9  # s; a duration within this of k / F or k dt counts as exactly on the grid
+MIN_STEP = 1e-9  # rad; consecutive waypoints closer than this are duplicates
+
+
+@runtime_checkable
+class CostModel(Protocol):
+    """Anything with a differentiable c_traj of timed trajectories (q (B, T, 7), t (B, T)) -> (B,).
+
+    It may also carry ``v_grip`` (rad/s), the reference's speed at gripper events.
+    """
+
+    def c_traj(self, q: Tensor, t: Tensor) -> Tensor: ...
+
+
+@dataclass(frozen=True)
+class RetimeConfig:
+    """Retiming settings; the defaults are the paper's where it gives them.
+
+    n_intervals (M), n_candidates, iterations, lr_theta, lr_tau (applied to log tau),
+    lambda_boundary: the paper's. v_grip: the boundary-speed target (rad/s); None takes the
+    cost model's ``v_grip`` if it has one, else 0.07 rad/s (the paper's).
+    nominal_speed (rad/s of joint-space path speed; the reference's median interior speed is
+    about 0.3), duration_spread, min_duration, max_duration (s): the initial durations and the
+    range of tau. control_dt (s): the control timestep the limits are checked at (this
+    project's planner samples at 0.01 s). velocity_scale, acceleration_scale: fractions of the
+    Franka limits to check against. fallback_growth, max_fallback_steps: the slow-down used
+    when no candidate satisfies the limits. fs: the encoder rate F.
+    """
+
+    n_intervals: int = 64
+    n_candidates: int = 16
+    iterations: int = 500
+    lr_theta: float = 0.08
+    lr_tau: float = 0.0375
+    lambda_boundary: float = 50.0
+    v_grip: float | None = None
+    nominal_speed: float = 0.3
+    duration_spread: float = 2.0
+    min_duration: float = 0.5
+    max_duration: float = 30.0
+    control_dt: float = 0.01
+    velocity_scale: float = 1.0
+    acceleration_scale: float = 1.0
+    fallback_growth: float = 1.05
+    max_fallback_steps: int = 60
+    fs: float = F_HZ
+
+    def __post_init__(self) -> None:
+        for name, low in (
+            ("n_intervals", 2),
+            ("n_candidates", 1),
+            ("iterations", 0),
+            ("max_fallback_steps", 1),
+        ):
+            if getattr(self, name) < low:
+                raise ConfigError(f"RetimeConfig.{name} must be >= {low}, got {getattr(self, name)}")
+        for name in ("lr_theta", "lr_tau", "nominal_speed", "fs"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"RetimeConfig.{name} must be positive, got {getattr(self, name)}")
+        if not self.lambda_boundary >= 0 or (self.v_grip is not None and not self.v_grip >= 0):
+            raise ConfigError("RetimeConfig: lambda_boundary and v_grip must be >= 0")
+        if not self.duration_spread >= 1 or not self.fallback_growth > 1:
+            raise ConfigError("RetimeConfig: duration_spread must be >= 1 and fallback_growth > 1")
+        if not 2.0 / self.fs <= self.min_duration < self.max_duration:
+            raise ConfigError(
+                f"RetimeConfig needs 2 / fs <= min_duration < max_duration, got {self.min_duration}, "
+                f"{self.max_duration} (fs = {self.fs})"
+            )
+        if not 0.0 < self.control_dt <= 0.1:
+            raise ConfigError(f"RetimeConfig.control_dt must be in (0, 0.1] s, got {self.control_dt}")
+        for name in ("velocity_scale", "acceleration_scale"):
+            if not 0.0 < getattr(self, name) <= 1.0:
+                raise ConfigError(f"RetimeConfig.{name} must be in (0, 1], got {getattr(self, name)}")
+
+
+# ---------------------------------------------------------------- the time scaling
+
+
+def time_fractions(theta: Tensor) -> Tensor:
+    """alpha = softmax(tanh(theta)) along the last axis: theta (..., M) -> (..., M), sums to 1."""
+    return torch.softmax(torch.tanh(theta), dim=-1)
+
+
+def timing_knots(alpha: Tensor, tau: Tensor) -> Tensor:
+    """Knot times (tau_0 = 0, ..., tau_M = tau): alpha (B, M), tau (B,) -> (B, M + 1).
+
+    The last knot is set to tau itself (not the rounded cumulative sum), so s(tau) = 1 exactly.
+    """
+    inner = torch.cumsum(alpha[:, :-1], dim=-1)  # (B, M - 1)
+    ends = torch.ones_like(alpha[:, :2])
+    frac = torch.cat([ends[:, :1] * 0.0, inner, ends[:, 1:]], dim=-1)  # (B, M + 1)
+    return tau[:, None] * frac
+
+
+def _edge_slope(h0: Tensor, h1: Tensor, d0: Tensor, d1: Tensor) -> Tensor:
+    """One-sided three-point end slope, set to 0 where its sign differs from the end secant d0.
+
+    (scipy's other clip, to 3 d0 where the secants change sign, cannot happen for increasing data.)
+    """
+    d = ((2.0 * h0 + h1) * d0 - h0 * d1) / (h0 + h1)
+    return d.clamp_min(0.0)
+
+
+def pchip_slopes(x: Tensor, y: Tensor) -> Tensor:
+    """Fritsch-Carlson monotone knot slopes for strictly increasing x and y (B, K + 1), K >= 2.
+
+    Inside: the weighted harmonic mean of the two neighbouring secants (weights 2h_k + h_{k-1}
+    and h_k + 2h_{k-1}), as scipy's `PchipInterpolator`; at the ends `_edge_slope`.
+    Returns (B, K + 1).
+    """
+    h = x[:, 1:] - x[:, :-1]  # (B, K)
+    delta = (y[:, 1:] - y[:, :-1]) / h  # (B, K) secants, all > 0
+    w1 = 2.0 * h[:, 1:] + h[:, :-1]
+    w2 = h[:, 1:] + 2.0 * h[:, :-1]
+    inner = (w1 + w2) / (w1 / delta[:, :-1] + w2 / delta[:, 1:])  # (B, K - 1)
+    first = _edge_slope(h[:, 0], h[:, 1], delta[:, 0], delta[:, 1])
+    last = _edge_slope(h[:, -1], h[:, -2], delta[:, -1], delta[:, -2])
+    return torch.cat([first[:, None], inner, last[:, None]], dim=-1)
+
+
+def pchip_eval(x: Tensor, y: Tensor, d: Tensor, t: Tensor) -> Tensor:
+    """The cubic Hermite interpolant through knots (x, y) with slopes d (B, K + 1) at t (B, N).
+
+    Times outside [x_0, x_K] are clamped to it. Differentiable in x, y, d (the interval index of
+    each t is piecewise constant and not differentiated). Returns (B, N).
+    """
+    K = x.shape[-1] - 1
+    j = torch.searchsorted(x.detach().contiguous(), t.detach().contiguous(), right=True) - 1
+    j = j.clamp(0, K - 1)  # (B, N) interval of each t
+    x0, x1 = torch.gather(x, 1, j), torch.gather(x, 1, j + 1)
+    y0, y1 = torch.gather(y, 1, j), torch.gather(y, 1, j + 1)
+    d0, d1 = torch.gather(d, 1, j), torch.gather(d, 1, j + 1)
+    h = x1 - x0
+    u = ((t - x0) / h).clamp(0.0, 1.0)
+    u2 = u * u
+    u3 = u2 * u
+    return (
+        (2 * u3 - 3 * u2 + 1) * y0 + (u3 - 2 * u2 + u) * h * d0 + (3 * u2 - 2 * u3) * y1 + (u3 - u2) * h * d1
+    )
+
+
+def time_scaling(theta: Tensor, tau: Tensor, t: Tensor) -> Tensor:
+    """s_{theta, tau}(t) in [0, 1]: theta (B, M), tau (B,), t (B, N) seconds -> (B, N)."""
+    x = timing_knots(time_fractions(theta), tau)  # (B, M + 1)
+    M = theta.shape[-1]
+    y = (torch.arange(M + 1, dtype=x.dtype, device=x.device) / M).expand_as(x)
+    return pchip_eval(x, y, pchip_slopes(x, y), t)
+
+
+# ---------------------------------------------------------------- the path
+
+
+@dataclass(frozen=True, eq=False)
+class ArcLengthPath:
+    """Polylines gamma_b in joint space parameterised by normalised arc length, one per row.
+
+    q: (B, n, 7) waypoints, rows padded by repeating their last waypoint; s: (B, n) normalised
+    arc length of each waypoint (0 .. 1, padded with 1); n: (B,) int64 valid waypoints (>= 2);
+    length: (B,) total joint-space length L (rad), so ||gamma_b'(s)|| = L_b.
+    """
+
+    q: Tensor
+    s: Tensor
+    n: Tensor
+    length: Tensor
+
+    def rows(self, index: Tensor) -> ArcLengthPath:
+        """The paths of rows `index` (R,) -> a path of R rows."""
+        return ArcLengthPath(self.q[index], self.s[index], self.n[index], self.length[index])
+
+    def __call__(self, s: Tensor) -> Tensor:
+        """gamma(s) for s (B, N) in [0, 1] -> (B, N, 7); linear in s between waypoints."""
+        B, N = s.shape
+        idx = torch.searchsorted(self.s, s.detach().contiguous(), right=True) - 1
+        idx = torch.minimum(idx.clamp_min(0), (self.n - 2)[:, None])  # (B, N) segment of each s
+        s0, s1 = torch.gather(self.s, 1, idx), torch.gather(self.s, 1, idx + 1)
+        w = ((s - s0) / (s1 - s0)).clamp(0.0, 1.0)  # (B, N)
+        q0 = torch.gather(self.q, 1, idx[..., None].expand(B, N, 7))  # (B, N, 7)
+        q1 = torch.gather(self.q, 1, (idx + 1)[..., None].expand(B, N, 7))
+        return q0 + w[..., None] * (q1 - q0)
+
+
+def _clean_stroke(index: int, q: np.ndarray) -> np.ndarray:
+    """Waypoints (n, 7) of stroke `index`, checked, without consecutive duplicates (last kept)."""
+    q = np.asarray(q, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 7 or q.shape[0] < 2:
+        raise InputError(f"stroke {index}: expected waypoints (n >= 2, 7), got {q.shape}")
+    if not np.isfinite(q).all():
+        raise InputError(
+            f"stroke {index}: waypoint {int(np.argmax(~np.isfinite(q).all(axis=1)))} is not finite"
+        )
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1) > MIN_STEP])
+    out = q[keep]
+    out[-1] = q[-1]  # the end configuration (a gripper event) is kept exactly
+    if len(out) < 2:
+        raise InputError(f"stroke {index} does not move (joint-space length < {MIN_STEP} rad)")
+    return out
+
+
+def arc_length_path(
+    strokes: Sequence[np.ndarray], dtype: torch.dtype = torch.float64, device: torch.device | None = None
+) -> ArcLengthPath:
+    """Arc-length polylines of strokes, each (n_i, 7) waypoints -> `ArcLengthPath` of len(strokes) rows."""
+    if len(strokes) == 0:
+        raise InputError("retime needs at least one stroke")
+    clean = [_clean_stroke(i, q) for i, q in enumerate(strokes)]
+    n_max = max(len(q) for q in clean)
+    q_pad = np.stack([np.concatenate([q, np.repeat(q[-1:], n_max - len(q), axis=0)]) for q in clean])
+    step = np.linalg.norm(np.diff(q_pad, axis=1), axis=2)  # (S, n - 1); 0 on padding
+    arc = np.concatenate([np.zeros((len(clean), 1)), np.cumsum(step, axis=1)], axis=1)  # (S, n)
+    length = arc[:, -1]
+    s = arc / length[:, None]
+    for b, q in enumerate(clean):
+        s[b, len(q) - 1 :] = 1.0  # exactly 1 at the end and on the padding
+
+    def tensor(a: np.ndarray, dt: torch.dtype = dtype) -> Tensor:
+        return torch.as_tensor(a, dtype=dt, device=device)
+
+    n = tensor(np.array([len(q) for q in clean]), torch.int64)
+    return ArcLengthPath(tensor(q_pad), tensor(s), n, tensor(length))
+
+
+def split_strokes(q: np.ndarray, events: Sequence[int]) -> list[np.ndarray]:
+    """Split a plan's waypoints q (T, 7) at gripper-event waypoint indices into strokes.
+
+    The waypoint of an event ends one stroke and starts the next. Events must be strictly
+    increasing and inside (0, T - 1); returns len(events) + 1 arrays.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    cuts = [0, *[int(e) for e in events], len(q) - 1]
+    for i, (a, b) in enumerate(itertools.pairwise(cuts)):
+        if not a < b:
+            raise InputError(f"split_strokes: cut {i + 1} at index {b} is not after index {a} (T = {len(q)})")
+    return [q[a : b + 1] for a, b in itertools.pairwise(cuts)]
+
+
+# ---------------------------------------------------------------- the objective
+
+
+class ObjectiveTerms(NamedTuple):
+    """Per-row terms of the retiming objective, each (B,)."""
+
+    total: Tensor
+    c_traj: Tensor
+    v_start: Tensor
+    v_end: Tensor
+
+
+def frame_times(tau: Tensor, fs: float = F_HZ) -> Tensor:
+    """The 15 Hz sample times of each row: k / fs for k = 0 .. floor(fs tau), then tau.
+
+    tau: (B,) (detached). Rows are padded by repeating tau. Returns (B, N).
+    """
+    tau = tau.detach()
+    n = torch.floor(tau * fs + TIME_TOL).to(torch.int64) + 1  # (B,) frames in [0, tau]
+    k = torch.arange(int(n.max()) + 1, dtype=tau.dtype, device=tau.device)
+    return torch.minimum(k[None, :] / fs, tau[:, None])  # (B, N)
+
+
+def retiming_objective(
+    theta: Tensor,
+    tau: Tensor,
+    path: ArcLengthPath,
+    model: CostModel,
+    lambda_boundary: float = 50.0,
+    v_grip: float = DEFAULT_V_GRIP,
+    fs: float = F_HZ,
+) -> ObjectiveTerms:
+    """c_traj(xi_{theta, tau}) + lambda_boundary ((v_start - v_grip)^2 + (v_end - v_grip)^2).
+
+    theta: (B, M); tau: (B,) seconds (> 2 / fs); path: B rows. xi samples gamma(s(t)) at
+    `frame_times`; v_start / v_end are the joint-space speeds averaged over the first / last
+    1 / fs seconds. Differentiable with respect to theta and tau.
+    """
+    t = frame_times(tau, fs)  # (B, N)
+    # The start of the last frame interval moves with tau (a differentiated sample time).
+    t_end = (tau - 1.0 / fs)[:, None]  # (B, 1)
+    s = time_scaling(theta, tau, torch.cat([t.to(tau.dtype), t_end], dim=1))  # (B, N + 1)
+    q = path(s[:, :-1])  # (B, N, 7)
+    c = model.c_traj(q, t)  # (B,)
+    v_start = path.length * fs * s[:, 1]
+    v_end = path.length * fs * (1.0 - s[:, -1])
+    boundary = (v_start - v_grip) ** 2 + (v_end - v_grip) ** 2
+    return ObjectiveTerms(c + lambda_boundary * boundary, c, v_start, v_end)
+
+
+# ---------------------------------------------------------------- optimisation
+
+
+def initial_durations(length: Tensor, config: RetimeConfig) -> Tensor:
+    """Initial durations (S, C): C log-spaced values in [T0 / spread, T0 spread], T0 = L / nominal_speed.
+
+    length: (S,) path lengths (rad). Clipped to [min_duration, max_duration].
+    """
+    expo = torch.linspace(-1.0, 1.0, config.n_candidates, dtype=length.dtype, device=length.device)
+    if config.n_candidates == 1:
+        expo = expo * 0.0
+    tau = (length / config.nominal_speed)[:, None] * config.duration_spread ** expo[None, :]
+    return tau.clamp(config.min_duration, config.max_duration)
+
+
+def optimise_timing(
+    path: ArcLengthPath, tau0: Tensor, model: CostModel, config: RetimeConfig, v_grip: float
+) -> tuple[Tensor, Tensor]:
+    """Adam on (theta, log tau) of B candidates at once from theta = 0, tau = tau0 (B,).
+
+    Returns the final (theta (B, M), tau (B,)), detached.
+    """
+    theta = torch.zeros(
+        len(tau0), config.n_intervals, dtype=tau0.dtype, device=tau0.device, requires_grad=True
+    )
+    log_tau = tau0.detach().log().clone().requires_grad_(True)
+    opt = torch.optim.Adam(
+        [{"params": [theta], "lr": config.lr_theta}, {"params": [log_tau], "lr": config.lr_tau}]
+    )
+    lo, hi = math.log(config.min_duration), math.log(config.max_duration)
+    for _ in range(config.iterations):
+        opt.zero_grad(set_to_none=True)
+        terms = retiming_objective(
+            theta, log_tau.exp(), path, model, config.lambda_boundary, v_grip, config.fs
+        )
+        # Rows are independent, so the gradient of the sum is each row's own gradient.
+        terms.total.sum().backward()
+        opt.step()
+        with torch.no_grad():
+            log_tau.clamp_(lo, hi)
+    return theta.detach(), log_tau.detach().exp()
+
+
+# ---------------------------------------------------------------- candidate selection
+
+
+def round_up_duration(tau: Tensor, dt: float) -> Tensor:
+    """tau (B,) rounded up to whole control steps of dt seconds."""
+    return torch.ceil(tau / dt - TIME_TOL / dt) * dt
+
+
+def control_samples(
+    theta: Tensor, tau: Tensor, path: ArcLengthPath, dt: float
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Samples at t = k dt, k = 0 .. tau / dt, of rows whose tau is a whole number of steps.
+
+    Returns (t (B, N), q (B, N, 7), n (B,) valid samples); rows are padded by repeating tau.
+    """
+    n = torch.round(tau / dt).to(torch.int64) + 1  # (B,)
+    k = torch.arange(int(n.max()), dtype=tau.dtype, device=tau.device)
+    t = torch.minimum(k[None, :] * dt, tau[:, None])  # (B, N)
+    return t, path(time_scaling(theta, tau, t)), n
+
+
+def limit_ratios(q: Tensor, n: Tensor, dt: float, limits: JointLimits) -> tuple[Tensor, Tensor]:
+    """Max over valid samples and joints of |v| / v_max and |a| / a_max (finite differences at dt).
+
+    q: (B, N, 7) uniform samples, n: (B,) valid samples per row. Returns two (B,) tensors.
+    """
+    v_max = torch.tensor(limits.v_max, dtype=q.dtype, device=q.device)
+    a_max = torch.tensor(limits.a_max, dtype=q.dtype, device=q.device)
+    k = torch.arange(q.shape[1], device=q.device)[None, :]  # (1, N)
+    v = (q[:, 1:] - q[:, :-1]) / dt  # (B, N - 1, 7)
+    a = (v[:, 1:] - v[:, :-1]) / dt  # (B, N - 2, 7)
+    v_ratio = _amax0((v.abs() / v_max).amax(-1) * (k[:, :-1] < (n - 1)[:, None]))
+    a_ratio = _amax0((a.abs() / a_max).amax(-1) * (k[:, :-2] < (n - 2)[:, None]))
+    return v_ratio, a_ratio
+
+
+def _amax0(x: Tensor) -> Tensor:
+    """Max over the last axis of non-negative x (B, K), 0 where K = 0."""
+    return x.amax(-1) if x.shape[-1] else torch.zeros(x.shape[:-1], dtype=x.dtype, device=x.device)
+
+
+class CandidateCheck(NamedTuple):
+    """Candidates with durations rounded to control steps, their limit ratios and 15 Hz c_traj, each (B,)."""
+
+    tau: Tensor
+    v_ratio: Tensor
+    a_ratio: Tensor
+    c_traj: Tensor
+    v_start: Tensor
+    v_end: Tensor
+
+    @property
+    def feasible(self) -> Tensor:
+        return (self.v_ratio <= 1.0) & (self.a_ratio <= 1.0) & torch.isfinite(self.c_traj)
+
+
+@torch.no_grad()
+def check_candidates(
+    theta: Tensor, tau: Tensor, path: ArcLengthPath, model: CostModel, config: RetimeConfig, v_grip: float
+) -> CandidateCheck:
+    """Round each candidate's tau up to control steps, check limits at control_dt, score c_traj at 15 Hz."""
+    tau_r = round_up_duration(tau, config.control_dt)
+    _, q, n = control_samples(theta, tau_r, path, config.control_dt)
+    v_ratio, a_ratio = limit_ratios(q, n, config.control_dt, _scaled_limits(config))
+    terms = retiming_objective(theta, tau_r, path, model, config.lambda_boundary, v_grip, config.fs)
+    return CandidateCheck(tau_r, v_ratio, a_ratio, terms.c_traj, terms.v_start, terms.v_end)
+
+
+def _scaled_limits(config: RetimeConfig) -> JointLimits:
+    return JointLimits(
+        q_min=LIMITS.q_min,
+        q_max=LIMITS.q_max,
+        v_max=LIMITS.v_max * config.velocity_scale,
+        a_max=LIMITS.a_max * config.acceleration_scale,
+        j_max=LIMITS.j_max,
+    )
+
+
+def slow_down_until_feasible(
+    theta: Tensor, tau: Tensor, path: ArcLengthPath, model: CostModel, config: RetimeConfig, v_grip: float
+) -> CandidateCheck:
+    """Uniformly slow one candidate (theta (1, M), tau (1,)) down until it satisfies the limits.
+
+    Each step multiplies tau by max(v ratio, sqrt(a ratio), 1) * fallback_growth (velocities
+    scale with 1 / tau, smooth accelerations with 1 / tau^2). Raises `PlanningError` after
+    `max_fallback_steps` steps.
+    """
+    for _ in range(config.max_fallback_steps):
+        check = check_candidates(theta, tau, path, model, config, v_grip)
+        if bool(check.feasible.all()):
+            return check
+        factor = torch.maximum(check.v_ratio, check.a_ratio.sqrt()).clamp_min(1.0)
+        tau = check.tau * factor * config.fallback_growth
+    raise PlanningError(
+        f"retime: no duration up to {float(tau[0]):.1f} s satisfies the velocity/acceleration limits"
+    )
+
+
+# ---------------------------------------------------------------- the operator
+
+
+@dataclass(frozen=True)
+class RetimeRecord:
+    """What retiming did to one stroke (for the alignment record).
+
+    tau: chosen duration (s); c_traj_before: of the stroke's given timing, or of constant path
+    speed at the nominal duration when none was given; c_traj_after: of the result at 15 Hz;
+    v_start, v_end: boundary speeds (rad/s, over the first / last 15 Hz frame interval);
+    v_ratio, a_ratio: peak fractions of the (scaled) limits at control_dt; n_rejected:
+    candidates over a limit; fallback: whether the slow-down fallback was used; seconds: this
+    stroke's share (1 / number of strokes) of the batch's wall time.
+    """
+
+    tau: float
+    c_traj_before: float
+    c_traj_after: float
+    v_start: float
+    v_end: float
+    v_ratio: float
+    a_ratio: float
+    n_rejected: int
+    n_candidates: int
+    fallback: bool
+    seconds: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass(frozen=True, eq=False)
+class RetimedStroke:
+    """A retimed stroke: t (T,) from 0 at control_dt and q (T, 7); t15 (N,), q15 (N, 7) at the
+    15 Hz frames k / 15 (plus the end when it falls between); alpha (M,) the chosen time
+    fractions; record: `RetimeRecord`."""
+
+    t: np.ndarray
+    q: np.ndarray
+    t15: np.ndarray
+    q15: np.ndarray
+    alpha: np.ndarray
+    record: RetimeRecord
+
+    @property
+    def duration(self) -> float:
+        return float(self.t[-1])
+
+
+def resolve_v_grip(model: CostModel, config: RetimeConfig) -> float:
+    """The config's v_grip, else the model's ``v_grip`` attribute, else 0.07 rad/s."""
+    if config.v_grip is not None:
+        return float(config.v_grip)
+    value = getattr(model, "v_grip", None)
+    return DEFAULT_V_GRIP if value is None else float(value)
+
+
+def _model_device(model: CostModel) -> torch.device:
+    """Where the cost lives: the first tensor of the model, or of its ``cost`` attribute (a bundle's
+    `TrajectoryCost`), if either is an nn.Module; else a ``device`` attribute; else CPU."""
+    for module in (model, getattr(model, "cost", None)):
+        if isinstance(module, nn.Module):
+            for tensor in (*module.parameters(), *module.buffers()):
+                return tensor.device
+    device = getattr(model, "device", None)
+    return torch.device(device) if device is not None else torch.device("cpu")
+
+
+def _check_times(index: int, t: np.ndarray, n: int) -> np.ndarray:
+    t = np.asarray(t, dtype=np.float64)
+    if t.shape != (n,) or not np.isfinite(t).all():
+        raise InputError(f"times[{index}]: expected finite times ({n},) for stroke {index}, got {t.shape}")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise InputError(f"times[{index}]: times must be strictly increasing; t[{bad[0] + 1}] <= t[{bad[0]}]")
+    return t - t[0]
+
+
+@torch.no_grad()
+def c_traj_before(
+    strokes: Sequence[np.ndarray],
+    times: Sequence[np.ndarray | None] | None,
+    path: ArcLengthPath,
+    model: CostModel,
+    config: RetimeConfig,
+) -> np.ndarray:
+    """c_traj (S,) of each stroke's given timing, or of constant path speed at the nominal
+    duration L / nominal_speed (clipped to the duration range) where none is given."""
+    if times is not None and len(times) != len(strokes):
+        raise InputError(f"times has {len(times)} entries for {len(strokes)} strokes")
+    tau = (path.length / config.nominal_speed).clamp(config.min_duration, config.max_duration)
+    theta = torch.zeros(len(tau), config.n_intervals, dtype=tau.dtype, device=tau.device)
+    out = retiming_objective(theta, tau, path, model, 0.0, 0.0, config.fs).c_traj.double().cpu().numpy()
+    for i, t in enumerate(times or []):
+        if t is not None:
+            t_i = torch.as_tensor(_check_times(i, t, len(strokes[i])), dtype=tau.dtype, device=tau.device)
+            q_i = torch.as_tensor(np.asarray(strokes[i], dtype=np.float64), device=tau.device)
+            out[i] = float(model.c_traj(q_i[None], t_i[None])[0])
+    return out
+
+
+class Choice(NamedTuple):
+    """The candidate kept for one stroke: its theta (1, M) and check (rows of length 1)."""
+
+    theta: Tensor
+    check: CandidateCheck
+    n_rejected: int
+    fallback: bool
+
+
+def _row(check: CandidateCheck, r: int) -> CandidateCheck:
+    return CandidateCheck(*(x[r : r + 1] for x in check))
+
+
+def choose_candidate(
+    stroke: int, theta: Tensor, check: CandidateCheck, path: ArcLengthPath, model: CostModel,
+    config: RetimeConfig, v_grip: float,
+) -> Choice:  # fmt: skip
+    """Lowest-c_traj survivor of stroke `stroke`'s candidates (rows stroke*C .. stroke*C + C - 1),
+    else the slowed-down lowest-c_traj candidate (`slow_down_until_feasible`)."""
+    C = config.n_candidates
+    rows = slice(stroke * C, (stroke + 1) * C)
+    feasible, c = check.feasible[rows], check.c_traj[rows]
+    n_rejected = int((~feasible).sum())
+    if bool(feasible.any()):
+        r = stroke * C + int(torch.where(feasible, c, torch.inf).argmin())
+        return Choice(theta[r : r + 1], _row(check, r), n_rejected, False)
+    finite = torch.isfinite(c)
+    r = stroke * C + (int(torch.where(finite, c, torch.inf).argmin()) if bool(finite.any()) else 0)
+    # A candidate whose optimisation diverged restarts from constant speed at its duration.
+    th = theta[r : r + 1] if bool(torch.isfinite(theta[r]).all()) else torch.zeros_like(theta[r : r + 1])
+    tau = check.tau[r : r + 1].nan_to_num(config.max_duration)
+    slow = slow_down_until_feasible(
+        th, tau, path.rows(torch.tensor([r], device=tau.device)), model, config, v_grip
+    )
+    return Choice(th, slow, n_rejected, True)
+
+
+@torch.no_grad()
+def _timed_arrays(
+    theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig
+) -> tuple[np.ndarray, ...]:
+    """Control-rate (t, q) and 15 Hz (t15, q15) samples of one row (theta (1, M), tau (1,))."""
+    t, q, n = control_samples(theta, tau, path, config.control_dt)
+    t15 = frame_times(tau, config.fs)[:, :-1]  # (1, K + 1) frames k / F
+    if float(tau[0] - t15[0, -1]) > TIME_TOL:
+        t15 = torch.cat([t15, tau[:, None]], dim=1)  # plus the end
+    q15 = path(time_scaling(theta, tau, t15))
+    k = int(n[0])
+    return tuple(x[0].double().cpu().numpy() for x in (t[:, :k], q[:, :k], t15, q15))
+
+
+def retime(
+    strokes: Sequence[np.ndarray],
+    model: CostModel,
+    config: RetimeConfig | None = None,
+    times: Sequence[np.ndarray | None] | None = None,
+    device: torch.device | str | None = None,
+) -> list[RetimedStroke]:
+    """Retime the strokes of a plan (each (n_i, 7) waypoints, gripper event to gripper event).
+
+    model: the cost (`CostModel`); times: optional original times (n_i,) per stroke, used only
+    for ``record.c_traj_before``; device: where to compute (default: the model's). All strokes
+    and candidates are optimised as one batch. Returns one `RetimedStroke` per stroke, each
+    within the velocity and acceleration limits at ``config.control_dt``.
+    """
+    cfg = config or RetimeConfig()
+    start = time.perf_counter()
+    dev = torch.device(device) if device is not None else _model_device(model)
+    v_grip = resolve_v_grip(model, cfg)
+    path = arc_length_path(strokes, torch.float64, dev)
+    S = len(strokes)
+    batch = path.rows(torch.arange(S, device=dev).repeat_interleave(cfg.n_candidates))  # row = stroke * C + c
+    before = c_traj_before(strokes, times, path, model, cfg)
+    theta, tau = optimise_timing(batch, initial_durations(path.length, cfg).reshape(-1), model, cfg, v_grip)
+    check = check_candidates(theta, tau, batch, model, cfg, v_grip)
+    choices = [choose_candidate(i, theta, check, batch, model, cfg, v_grip) for i in range(S)]
+    seconds = (time.perf_counter() - start) / S
+    return [
+        _finish(ch, path.rows(torch.tensor([i], device=dev)), before[i], seconds, cfg)
+        for i, ch in enumerate(choices)
+    ]
+
+
+def _finish(
+    choice: Choice, path: ArcLengthPath, before: float, seconds: float, config: RetimeConfig
+) -> RetimedStroke:
+    check = choice.check
+    t, q, t15, q15 = _timed_arrays(choice.theta, check.tau, path, config)
+    record = RetimeRecord(
+        tau=float(check.tau[0]), c_traj_before=float(before), c_traj_after=float(check.c_traj[0]),
+        v_start=float(check.v_start[0]), v_end=float(check.v_end[0]), v_ratio=float(check.v_ratio[0]),
+        a_ratio=float(check.a_ratio[0]), n_rejected=choice.n_rejected, n_candidates=config.n_candidates,
+        fallback=choice.fallback, seconds=seconds,
+    )  # fmt: skip
+    alpha = time_fractions(choice.theta)[0].double().cpu().numpy()
+    return RetimedStroke(t=t, q=q, t15=t15, q15=q15, alpha=alpha, record=record)

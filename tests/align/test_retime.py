@@ -1,0 +1,319 @@
+"""Retiming: the PCHIP time scaling, the arc-length path, the objective's gradients, candidate
+selection under the limits, the boundary-speed penalty and batching."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from scipy.interpolate import PchipInterpolator
+from torch import Tensor
+
+from datafarm.align.retime import (
+    DEFAULT_V_GRIP,
+    RetimeConfig,
+    arc_length_path,
+    frame_times,
+    initial_durations,
+    optimise_timing,
+    pchip_eval,
+    pchip_slopes,
+    resolve_v_grip,
+    retime,
+    retiming_objective,
+    split_strokes,
+    time_fractions,
+    time_scaling,
+    timing_knots,
+)
+from datafarm.errors import ConfigError, InputError
+from datafarm.reference.latent import TrajectoryCost
+from datafarm.robot import HOME, LIMITS
+from tests.reference.test_latent import _random_cost, trained  # noqa: F401  (module fixture)
+
+FS = 15.0
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def smooth_stroke(rng: np.random.Generator, n: int = 60, size: float = 0.4) -> np.ndarray:
+    """A smooth joint-space path (n, 7) from near HOME: a minimum-jerk reach plus a side bump."""
+    u = np.linspace(0.0, 1.0, n)[:, None]
+    reach = rng.normal(0.0, size, 7) * (10 * u**3 - 15 * u**4 + 6 * u**5)
+    return HOME + rng.normal(0.0, 0.05, 7) + reach + rng.normal(0.0, size / 4, 7) * np.sin(np.pi * u)
+
+
+def distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Distance of points p (N, 7) to the polyline through poly (n, 7) -> (N,)."""
+    a, b = poly[:-1], poly[1:]  # (n - 1, 7)
+    ab = b - a
+    w = np.einsum("nsj,sj->ns", p[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-300)
+    closest = a[None] + np.clip(w, 0.0, 1.0)[..., None] * ab[None]  # (N, n - 1, 7)
+    return np.linalg.norm(p[:, None] - closest, axis=2).min(axis=1)
+
+
+def finite_difference_ratios(q: np.ndarray, dt: float) -> tuple[float, float]:
+    v = np.diff(q, axis=0) / dt
+    a = np.diff(v, axis=0) / dt
+    return float((np.abs(v) / LIMITS.v_max).max()), float((np.abs(a) / LIMITS.a_max).max())
+
+
+# ---------------------------------------------------------------- config
+
+
+def test_defaults_are_the_papers() -> None:
+    c = RetimeConfig()
+    assert (c.n_intervals, c.n_candidates, c.iterations) == (64, 16, 500)
+    assert (c.lr_theta, c.lr_tau, c.lambda_boundary) == (0.08, 0.0375, 50.0)
+    assert c.v_grip is None and DEFAULT_V_GRIP == 0.07 and c.fs == 15.0
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [("n_intervals", 1), ("n_candidates", 0), ("lr_tau", 0.0), ("lambda_boundary", -1.0), ("v_grip", -0.1),
+     ("duration_spread", 0.5), ("min_duration", 0.1), ("max_duration", 0.4), ("control_dt", 0.0),
+     ("velocity_scale", 1.5), ("fallback_growth", 1.0)],
+)  # fmt: skip
+def test_bad_config_values_raise(field: str, value: float) -> None:
+    with pytest.raises(ConfigError, match=field):
+        replace(RetimeConfig(), **{field: value})
+
+
+# ---------------------------------------------------------------- the time scaling
+
+
+def test_time_fractions_sum_to_one_with_bounded_ratio() -> None:
+    rng = np.random.default_rng(0)
+    theta = torch.tensor(np.concatenate([rng.normal(0, 1, (3, 64)), 1e3 * np.sign(rng.normal(size=(2, 64)))]))
+    alpha = time_fractions(theta)
+    torch.testing.assert_close(alpha.sum(-1), torch.ones(5, dtype=torch.float64))
+    ratio = alpha.amax(-1) / alpha.amin(-1)
+    assert bool((ratio <= math.e**2 * (1 + 1e-12)).all())
+    assert float(ratio[3:].min()) == pytest.approx(math.e**2)  # saturated logits reach the bound
+
+
+def test_pchip_matches_scipy_interpolates_knots_and_is_monotone() -> None:
+    rng = np.random.default_rng(1)
+    x = np.concatenate([[0.0], np.cumsum(rng.uniform(0.01, 1.0, 12))])
+    y = np.concatenate([[0.0], np.cumsum(rng.uniform(0.001, 1.0, 12))])
+    X, Y = torch.tensor(x)[None], torch.tensor(y)[None]
+    d = pchip_slopes(X, Y)
+    ref = PchipInterpolator(x, y)
+    np.testing.assert_allclose(d[0].numpy(), ref.derivative()(x), rtol=1e-12, atol=1e-12)
+    t = torch.linspace(0.0, x[-1], 4001, dtype=torch.float64)[None]
+    s = pchip_eval(X, Y, d, t)[0].numpy()
+    np.testing.assert_allclose(s, ref(t[0].numpy()), atol=1e-12)
+    np.testing.assert_allclose(pchip_eval(X, Y, d, X)[0].numpy(), y, atol=1e-14)
+    assert np.all(np.diff(s) >= -1e-15)
+
+
+def test_time_scaling_runs_from_0_to_1_through_the_timing_knots() -> None:
+    rng = np.random.default_rng(2)
+    theta = torch.tensor(rng.normal(0.0, 2.0, (3, 64)))
+    tau = torch.tensor([0.8, 3.3, 7.1], dtype=torch.float64)
+    knots = timing_knots(time_fractions(theta), tau)  # (3, 65)
+    torch.testing.assert_close(knots[:, -1], tau, rtol=0, atol=0)
+    s_knots = time_scaling(theta, tau, knots)
+    torch.testing.assert_close(s_knots, (torch.arange(65) / 64.0).expand(3, 65).double(), rtol=0, atol=1e-14)
+    t = torch.linspace(0.0, 1.0, 3001, dtype=torch.float64)[None] * tau[:, None]
+    s = time_scaling(theta, tau, t)
+    assert bool((s[:, 0] == 0).all()) and bool((s[:, -1] == 1).all())
+    assert bool((s.diff(dim=1) >= -1e-15).all())
+
+
+# ---------------------------------------------------------------- the path
+
+
+def test_path_is_the_arc_length_polyline() -> None:
+    rng = np.random.default_rng(3)
+    a = smooth_stroke(rng, 30)
+    b = np.concatenate([smooth_stroke(rng, 12), smooth_stroke(rng, 12)[-1:]])
+    b_dup = np.insert(b, 5, b[5], axis=0)  # a repeated waypoint is dropped
+    path = arc_length_path([a, b_dup])
+    assert path.n.tolist() == [30, 13]
+    lengths = [np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in (a, b)]
+    np.testing.assert_allclose(path.length.numpy(), lengths, rtol=1e-12)
+    np.testing.assert_allclose(path(path.s)[1, :13].numpy(), b, atol=1e-12)  # waypoints at their s
+    s = torch.rand(2, 500, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    q = path(s).numpy()
+    assert distance_to_polyline(q[0], a).max() < 1e-12 and distance_to_polyline(q[1], b).max() < 1e-12
+    # ||gamma'(s)|| = L: a step ds moves by L ds (away from corners, inside a segment).
+    ds = 1e-7
+    speed = np.linalg.norm(path(s + ds).numpy() - q, axis=2) / ds
+    np.testing.assert_allclose(np.median(speed, axis=1), lengths, rtol=1e-5)
+    with pytest.raises(InputError, match="stroke 1 does not move"):
+        arc_length_path([a, np.tile(HOME, (4, 1))])
+    with pytest.raises(InputError, match="stroke 0"):
+        arc_length_path([a[:, :6]])
+
+
+def test_split_strokes_shares_event_waypoints() -> None:
+    q = np.arange(70, dtype=np.float64).reshape(10, 7)
+    parts = split_strokes(q, [3, 7])
+    assert [len(p) for p in parts] == [4, 5, 3]
+    np.testing.assert_array_equal(parts[1][0], q[3])
+    with pytest.raises(InputError, match="cut 2"):
+        split_strokes(q, [3, 3])
+
+
+# ---------------------------------------------------------------- the objective
+
+
+def test_objective_gradcheck_in_theta_and_tau() -> None:
+    cost = _random_cost(0, torch.float64)
+    rng = np.random.default_rng(4)
+    path = arc_length_path([smooth_stroke(rng, 30), smooth_stroke(rng, 25)])
+    theta = torch.tensor(rng.normal(0.0, 0.7, (2, 64)), requires_grad=True)
+    tau = torch.tensor([1.93, 2.41], dtype=torch.float64, requires_grad=True)  # off the 1/15 s grid
+
+    def objective(th: Tensor, ta: Tensor) -> Tensor:
+        return retiming_objective(th, ta, path, cost, 50.0, 0.07).total
+
+    assert torch.autograd.gradcheck(objective, (theta, tau), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_boundary_speeds_are_mean_speeds_over_the_first_and_last_frame() -> None:
+    """On a straight path the joint speed over a frame is exactly ||q(t + 1/F) - q(t)|| F."""
+    rng = np.random.default_rng(5)
+    line = np.stack([HOME, HOME + rng.normal(0.0, 0.3, 7)])
+    path = arc_length_path([line])
+    theta, tau = torch.tensor(rng.normal(0, 1, (1, 64))), torch.tensor([2.37], dtype=torch.float64)
+    cost = _random_cost(1, torch.float64)
+    terms = retiming_objective(theta, tau, path, cost, 50.0, 0.07)
+    t = torch.tensor([[0.0, 1 / FS, 2.37 - 1 / FS, 2.37]], dtype=torch.float64)
+    q = path(time_scaling(theta, tau, t))[0].numpy()
+    assert float(terms.v_start[0]) == pytest.approx(np.linalg.norm(q[1] - q[0]) * FS, rel=1e-12)
+    assert float(terms.v_end[0]) == pytest.approx(np.linalg.norm(q[3] - q[2]) * FS, rel=1e-12)
+    boundary = (terms.v_start - 0.07) ** 2 + (terms.v_end - 0.07) ** 2
+    torch.testing.assert_close(terms.total, terms.c_traj + 50.0 * boundary)
+    times = frame_times(tau)[0]
+    assert times[-1] == 2.37 and times[-2] == pytest.approx(35 / FS) and len(times) == 37
+
+
+def test_initial_durations_are_log_spaced_around_the_nominal() -> None:
+    cfg = RetimeConfig()
+    tau = initial_durations(torch.tensor([0.9, 100.0], dtype=torch.float64), cfg)
+    assert tau.shape == (2, 16)
+    np.testing.assert_allclose(tau[0, [0, -1]].numpy(), [1.5, 6.0])
+    np.testing.assert_allclose(np.diff(np.log(tau[0].numpy())), math.log(4.0) / 15)
+    assert float(tau[1].max()) == cfg.max_duration
+
+
+# ---------------------------------------------------------------- the operator
+
+
+def check_retimed(out: list, strokes: list[np.ndarray], dt: float) -> None:
+    """Geometry kept, ends exact, control samples uniform and within the limits, 15 Hz frames."""
+    for o, stroke in zip(out, strokes, strict=True):
+        assert distance_to_polyline(o.q, stroke).max() < 1e-9
+        assert distance_to_polyline(o.q15, stroke).max() < 1e-9
+        np.testing.assert_array_equal(o.q[0], stroke[0])
+        np.testing.assert_allclose(o.q[-1], stroke[-1], atol=1e-12)
+        np.testing.assert_allclose(np.diff(o.t), dt, atol=1e-9)
+        v_ratio, a_ratio = finite_difference_ratios(o.q, dt)
+        assert v_ratio <= 1.0 and a_ratio <= 1.0
+        assert o.record.v_ratio == pytest.approx(v_ratio) and o.record.a_ratio == pytest.approx(a_ratio)
+        k = np.arange(math.floor(o.duration * FS + 1e-9) + 1)
+        np.testing.assert_allclose(o.t15[: len(k)], k / FS, atol=1e-12)
+        assert o.duration == pytest.approx(o.record.tau)
+
+
+def test_retimed_strokes_keep_the_path_and_the_limits(
+    trained: tuple[TrajectoryCost, dict[str, float], list[np.ndarray]],  # noqa: F811
+) -> None:
+    cost = trained[0]
+    rng = np.random.default_rng(6)
+    strokes = [smooth_stroke(rng, 60), smooth_stroke(rng, 40, 0.2)]
+    times = [np.linspace(0.0, 3.0, 60), None]
+    cfg = RetimeConfig(iterations=20, n_candidates=4)
+    out = retime(strokes, cost, cfg, times=times)
+    check_retimed(out, strokes, cfg.control_dt)
+    with torch.no_grad():
+        q0 = torch.tensor(strokes[0])[None]
+        given = float(cost.c_traj(q0, torch.tensor(times[0])[None])[0])
+    assert out[0].record.c_traj_before == pytest.approx(given, rel=1e-6)
+    for o in out:
+        assert np.isfinite(o.record.c_traj_after) and 0 <= o.record.n_rejected <= 4
+        assert o.alpha.shape == (64,) and o.alpha.sum() == pytest.approx(1.0)
+        assert o.record.fallback == (o.record.n_rejected == 4)
+
+
+def test_no_survivor_falls_back_to_a_slower_feasible_trajectory() -> None:
+    """Every initial duration is far too short for the limits: the fallback slows one down."""
+    cost = _random_cost(2, torch.float32)
+    rng = np.random.default_rng(7)
+    strokes = [smooth_stroke(rng, 50, 1.0)]
+    cfg = RetimeConfig(
+        iterations=3, n_candidates=3, nominal_speed=10.0, duration_spread=1.1, max_duration=0.6
+    )
+    (out,) = retime(strokes, cost, cfg)
+    assert out.record.fallback and out.record.n_rejected == 3
+    assert out.duration > cfg.max_duration
+    check_retimed([out], strokes, cfg.control_dt)
+    assert max(out.record.v_ratio, out.record.a_ratio) > 0.5  # slowed down just enough, not arbitrarily
+
+
+def test_boundary_penalty_pulls_boundary_speeds_to_v_grip(
+    trained: tuple[TrajectoryCost, dict[str, float], list[np.ndarray]],  # noqa: F811
+) -> None:
+    cost = trained[0]
+    rng = np.random.default_rng(0)
+    path = arc_length_path([smooth_stroke(rng), smooth_stroke(rng)])
+    batch = path.rows(torch.arange(2).repeat_interleave(4))
+    deviation = {}
+    for lam in (50.0, 0.0):
+        cfg = RetimeConfig(iterations=40, n_candidates=4, lambda_boundary=lam)
+        theta, tau = optimise_timing(batch, initial_durations(path.length, cfg).reshape(-1), cost, cfg, 0.07)
+        with torch.no_grad():
+            terms = retiming_objective(theta, tau, batch, cost, 0.0, 0.07)
+        deviation[lam] = float((torch.cat([terms.v_start, terms.v_end]) - 0.07).abs().median())
+    assert deviation[50.0] < 0.8 * deviation[0.0]
+
+
+def test_batched_strokes_equal_one_at_a_time() -> None:
+    cost = _random_cost(3, torch.float64)
+    rng = np.random.default_rng(8)
+    strokes = [smooth_stroke(rng, 40, 0.3), smooth_stroke(rng, 25, 0.5)]
+    cfg = RetimeConfig(iterations=8, n_candidates=3)
+    batched = retime(strokes, cost, cfg)
+    for stroke, b in zip(strokes, batched, strict=True):
+        (single,) = retime([stroke], cost, cfg)
+        assert single.record.tau == pytest.approx(b.record.tau, rel=1e-9)
+        assert single.record.c_traj_after == pytest.approx(b.record.c_traj_after, rel=1e-8)
+        np.testing.assert_allclose(single.q, b.q, atol=1e-9)
+        np.testing.assert_allclose(single.alpha, b.alpha, atol=1e-9)
+
+
+class _BundleLike:
+    """A cost model that is not an nn.Module and carries its own v_grip (as a bundle does)."""
+
+    def __init__(self, cost: TrajectoryCost, v_grip: float) -> None:
+        self.cost, self.v_grip = cost, v_grip
+
+    def c_traj(self, q: Tensor, t: Tensor) -> Tensor:
+        return self.cost.c_traj(q, t)
+
+
+def test_v_grip_comes_from_the_model_unless_configured() -> None:
+    cost = _random_cost(4, torch.float32)
+    bundle = _BundleLike(cost, 0.11)
+    assert resolve_v_grip(cost, RetimeConfig()) == DEFAULT_V_GRIP
+    assert resolve_v_grip(bundle, RetimeConfig()) == 0.11
+    assert resolve_v_grip(bundle, RetimeConfig(v_grip=0.05)) == 0.05
+    rng = np.random.default_rng(9)
+    (out,) = retime([smooth_stroke(rng, 20, 0.3)], bundle, RetimeConfig(iterations=2, n_candidates=2))
+    check_retimed([out], [out.q], 0.01)
+    with pytest.raises(InputError, match="times"):
+        retime(
+            [smooth_stroke(rng, 20)], bundle, RetimeConfig(iterations=1, n_candidates=1), times=[None, None]
+        )
