@@ -1,9 +1,11 @@
 """Robot-sphere signed distances (FK included) vs MuJoCo collision checking, per configuration.
 
-Figures: configurations/s of `robot_scene_distance` against 10 primitives at batch 4,096; the
-same-run baseline of MuJoCo (mj_kinematics + mj_geomDistance of every robot collision geom
-against the 10 obstacle geoms) in a Python loop; the sphere count; the conservativeness rate
-(obstacle trials the spheres call free that MuJoCo also calls free); the grasp-free rates.
+Figures: configurations/s of `robot_scene_distance` against 10 primitives at batch 4,096
+(float64 and float32, "any" spheres); the same-run baseline of MuJoCo (mj_kinematics +
+mj_geomDistance of every robot collision geom against the 10 obstacle geoms) in a Python loop;
+the sphere count of each set and the time to load them (cache) or fit them afresh; the
+conservativeness rate (obstacle trials the spheres call free that MuJoCo also calls free); the
+table-free rates of top-down grasps per TCP height, "open" spheres against MuJoCo.
 
     .venv/bin/python bench/bench_spheres.py
 """
@@ -26,7 +28,7 @@ from tests.planning import mujoco_check as mc  # noqa: E402
 from tests.planning.test_collision import grasp_free_rates  # noqa: E402
 
 from datafarm.planning import make_primitives, robot_scene_distance, table_halfspace  # noqa: E402
-from datafarm.robot.spheres import robot_spheres  # noqa: E402
+from datafarm.robot.spheres import fit_spheres, robot_spheres  # noqa: E402
 
 
 def _scene(rng: np.random.Generator) -> tuple[list[tuple[str, np.ndarray, np.ndarray]], object]:
@@ -78,9 +80,25 @@ def _mujoco_rate(items: list, q: np.ndarray) -> float:
     return len(q) / (time.perf_counter() - start)
 
 
+def _sphere_sets(quick: bool) -> dict[str, float]:
+    """Sphere counts per set, the (cached) load time and, unless quick, the fresh fit time (s)."""
+    out: dict[str, float] = {}
+    for gripper in ("open", "closed", "any"):
+        robot_spheres.cache_clear()
+        start = time.perf_counter()
+        out[f"spheres_{gripper}"] = float(robot_spheres(gripper).num_spheres)
+        out[f"load_s_{gripper}"] = time.perf_counter() - start
+        if not quick:
+            start = time.perf_counter()
+            fit_spheres(gripper)
+            out[f"fit_s_{gripper}"] = time.perf_counter() - start
+    return out
+
+
 def run(quick: bool = False) -> dict[str, float]:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     rng = np.random.default_rng(0)
+    sets = _sphere_sets(quick)
     spheres = robot_spheres()
     items, prims = _scene(rng)
     batch, reps = (1024, 3) if quick else (4096, 10)
@@ -101,8 +119,9 @@ def run(quick: bool = False) -> dict[str, float]:
     trials = mc.obstacle_trials(station, rng, 300 if quick else 3000)
     free = mc.sphere_min_distances(trials) > 0
     mj_free = np.array([t[3] >= 0 for t in trials])
-    grasp = grasp_free_rates(station, 20 if quick else 100, seed=7)
+    grasp = grasp_free_rates(station, 8 if quick else 40, seed=7)
     figures = {
+        **sets,
         "spheres": float(spheres.num_spheres),
         "sphere_configs_per_s": sphere_rate,
         "mujoco_configs_per_s": mujoco_rate,

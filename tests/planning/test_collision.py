@@ -15,7 +15,8 @@ from datafarm.planning import (
     robot_scene_distance,
     table_halfspace,
 )
-from datafarm.planning.collision import self_distance
+from datafarm.planning.collision import scene_distances, self_distance
+from datafarm.planning.geometry import sphere_distances
 from datafarm.robot import HOME, ik
 from datafarm.robot.spheres import robot_spheres
 from tests.planning import mujoco_check as mc
@@ -69,46 +70,80 @@ def test_self_free_means_mujoco_free(station: mc.Station) -> None:
             assert mc.min_distance(station, ga, gb) >= 0
 
 
-def _topdown_grasps(n: int, rng: np.random.Generator) -> torch.Tensor:
-    """TCP poses 1-5 cm above the table, pointing straight down, random yaw: (n, 4, 4)."""
+GRASP_HEIGHTS = (0.02, 0.03, 0.04, 0.05, 0.06)
+
+
+def _topdown_grasps(n: int, height: float, rng: np.random.Generator) -> torch.Tensor:
+    """TCP poses `height` above the table, pointing straight down, random place and yaw: (n, 4, 4)."""
     yaw = rng.uniform(-math.pi, math.pi, n)
     T = torch.zeros(n, 4, 4, dtype=torch.float64)
     c, s = torch.from_numpy(np.cos(yaw)), torch.from_numpy(np.sin(yaw))
     T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1], T[:, 2, 2], T[:, 3, 3] = c, s, s, -c, -1.0, 1.0
-    T[:, :3, 3] = torch.from_numpy(rng.uniform([0.35, -0.3, 0.01], [0.7, 0.3, 0.05], size=(n, 3)))
+    T[:, :2, 3] = torch.from_numpy(rng.uniform([0.35, -0.3], [0.7, 0.3], size=(n, 2)))
+    T[:, 2, 3] = height
     return T
 
 
 def grasp_free_rates(station: mc.Station, n: int, seed: int) -> dict[str, float]:
-    """Shares of the IK solutions of n top-down grasps that are free of the table.
+    """Table-free shares of the IK solutions of n top-down grasps per TCP height (GRASP_HEIGHTS).
 
-    mujoco_free: MuJoCo with the gripper open; free_open / free_any: the spheres of
-    robot_spheres("open") / robot_spheres("any"); *_given_mujoco: among the MuJoCo-free ones.
+    The task objects (plush toys 6-10 cm tall, a banana 3-4 cm thick) are grasped top-down with the
+    TCP near their mid-height, 2-6 cm above the table, with the gripper open. Per height h (cm):
+    mujoco_free_h: MuJoCo's verdict (gripper open); open_given_mujoco_h: the share of those that
+    robot_spheres("open") also calls free; violations_h: poses the spheres call free but MuJoCo
+    does not (must be 0).
     """
-    T = _topdown_grasps(n, np.random.default_rng(seed))
-    q, valid = ik(T)
-    q = q[valid]  # (M, 7)
-    mj = torch.tensor([mc.table_distance(station, qi.numpy(), 0) >= 0 for qi in q])
+    rng = np.random.default_rng(seed)
     table = make_primitives(halfspaces=[table_halfspace()])
-    rates = {"solutions": float(q.shape[0]), "mujoco_free": float(mj.double().mean())}
-    for gripper in ("open", "any"):
-        free = robot_scene_distance(q, table, robot_spheres(gripper)).amin(dim=(-1, -2)) > 0
-        rates[f"free_{gripper}"] = float(free.double().mean())
-        rates[f"free_{gripper}_given_mujoco"] = float(free[mj].double().mean())
-        rates[f"violations_{gripper}"] = float((free & ~mj).sum())
+    spheres = robot_spheres("open")
+    rates: dict[str, float] = {}
+    for h in GRASP_HEIGHTS:
+        q, valid = ik(_topdown_grasps(n, h, rng))
+        q = q[valid]  # (M, 7)
+        mj = torch.tensor([mc.table_distance(station, qi.numpy(), 0) >= 0 for qi in q])
+        free = robot_scene_distance(q, table, spheres).amin(dim=(-1, -2)) > 0
+        cm = round(h * 100)
+        rates[f"solutions_{cm}cm"] = float(q.shape[0])
+        rates[f"mujoco_free_{cm}cm"] = float(mj.double().mean())
+        rates[f"open_given_mujoco_{cm}cm"] = float(free[mj].double().mean()) if mj.any() else float("nan")
+        rates[f"violations_{cm}cm"] = float((free & ~mj).sum())
     return rates
 
 
 def test_topdown_grasps_free_of_the_table(station: mc.Station) -> None:
-    rates = grasp_free_rates(station, 40, seed=5)
-    assert rates["solutions"] > 300
-    assert rates["violations_open"] == 0 and rates["violations_any"] == 0
-    # The open fingertips end 2 cm below the TCP, so MuJoCo itself finds table contact for about
-    # a quarter of these poses; the spheres stick out up to ~1.5 cm further (bulge + slack), which
-    # costs the poses with the TCP below ~3.5 cm (measured: ~46 % of the MuJoCo-free ones kept).
-    assert 0.6 < rates["mujoco_free"] < 0.9
-    assert rates["free_open_given_mujoco"] > 0.35
-    assert rates["free_any"] <= rates["free_open"]
+    rates = grasp_free_rates(station, 12, seed=5)
+    assert all(rates[f"violations_{round(h * 100)}cm"] == 0 for h in GRASP_HEIGHTS)
+    for cm in (3, 4, 5, 6):
+        assert rates[f"solutions_{cm}cm"] > 80
+        assert rates[f"mujoco_free_{cm}cm"] > 0.9  # the open pads end 2.0 cm below the TCP
+        # the open fingertip spheres stick out at most 6 mm, so from 3 cm nearly all are kept
+        assert rates[f"open_given_mujoco_{cm}cm"] >= 0.9
+    # at 2 cm the pads sit 0.3 mm above the table: MuJoCo's "free" is a hair, the spheres' is not
+    assert rates["open_given_mujoco_2cm"] < 0.5 or math.isnan(rates["open_given_mujoco_2cm"])
+
+
+def test_scene_distances_match_the_generic_sdfs(rng: np.random.Generator) -> None:
+    """The fast per-type kernel gives the numbers of geometry.sphere_distances, batched scenes too."""
+    eye = torch.eye(4, dtype=torch.float64)
+    T = eye.clone()
+    T[:3, :3] = torch.from_numpy(mc._random_rotation(rng))
+    T[:3, 3] = torch.tensor([0.5, 0.1, 0.2])
+    prims = make_primitives(
+        boxes=[(T, torch.tensor([0.05, 0.03, 0.1]))],
+        cylinders=[(T, 0.04, 0.08), (eye, 0.1, 0.02)],
+        spheres=[(torch.tensor([0.45, 0.0, 0.35]), 0.08)],
+        capsules=[(torch.tensor([0.3, -0.2, 0.3]), torch.tensor([0.3, 0.2, 0.3]), 0.03)],
+        halfspaces=[table_halfspace(0.05)],
+    )
+    centers = torch.from_numpy(rng.uniform([0.2, -0.3, -0.1], [0.8, 0.3, 0.5], size=(6, 50, 3)))
+    radii = torch.from_numpy(rng.uniform(0.005, 0.05, 50))
+    np.testing.assert_allclose(
+        scene_distances(centers, radii, prims), sphere_distances(centers, radii, prims), atol=1e-12
+    )
+    batched = mc.stack_primitives([prims] * 6)  # one scene per leading index
+    np.testing.assert_allclose(
+        scene_distances(centers, radii, batched), sphere_distances(centers, radii, batched), atol=1e-12
+    )
 
 
 def test_table_ignored_for_mounted_links() -> None:

@@ -3,7 +3,16 @@
 Nothing here is hand-typed: every sphere comes from the collision geoms of `mj_model()`
 (geoms with `contype` or `conaffinity` set; the visual group-2 meshes are ignored).
 
-How the spheres are made (per body group, deterministic, a few seconds for the whole robot):
+Which set to use (`robot_spheres(gripper=...)`): the fingers move, so the spheres of the
+gripper depend on its opening. The planner knows the gripper state of every segment:
+- "open": the fingers fully open (approach, retreat, transit with an empty hand). The tightest
+  set near the fingertips: the open pads end 2.0 cm below the TCP.
+- "closed": the fingers fully closed on nothing (the pads then reach 3.3 cm below the TCP).
+- "any": swept over every opening from open to closed, so it is conservative whatever the
+  gripper does: use it while holding an object (the fingers sit at the object's width), while
+  the gripper opens or closes, and whenever the state is unknown. This is the default.
+
+How the spheres are made (per body group and part, deterministic):
 
 1. Geometry. MuJoCo collides a mesh geom through the *convex hull* of its vertices, so each
    collision geom (mesh or box) becomes one convex piece: the hull of its vertices, placed with
@@ -12,38 +21,52 @@ How the spheres are made (per body group, deterministic, a few seconds for the w
    joins "base". The fingers move with the gripper opening, so MuJoCo itself drives the gripper
    actuator (it solves the closed-loop linkage) to `gripper_openings` postures from fully open to
    fully closed; with `gripper="any"` each finger geom contributes the hull of its vertices at
-   every two consecutive openings, which contains the swept finger, so the spheres are
-   conservative for any opening. "open" / "closed" keep only one end.
-2. Surface. Every hull is triangulated finely (longest-edge bisection to edges <= 5 mm).
-3. Candidates. Grid points inside a piece (radius = inscribed distance in that piece + the
-   allowed bulge) and surface points (radius = the bulge). A ball of the inscribed radius lies
-   inside the convex piece, so a candidate sticks out of its piece by at most the bulge
-   (`max_bulge` = 2 cm for arm links, `gripper_max_bulge` = 1 cm for the gripper).
-4. Greedy set cover of surface points (one per 1 cm voxel): repeatedly take the candidate that
-   contains most still-open points; a point closes once it lies within reach + `slack` of a chosen
-   sphere.
-5. Radii. A ball is convex, so it contains a triangle exactly when it contains its three corners:
-   every surface triangle is given to the chosen sphere that needs the least growth to hold it,
-   and each radius becomes its farthest assigned corner + `extra_margin` (1 mm). The whole hull
-   surface is thus inside the spheres, with no sampling gap.
+   every two consecutive openings, which contains the swept finger.
+2. Parts. Each piece is an arm piece (links and the mount), the palm (the 2F-85 housing), a
+   fingertip piece (followers and pads, the only parts below the TCP), a linkage piece (drivers,
+   couplers, spring links) or, for "any", a swept finger piece. Each part has its own `PartFit`:
+   the fingertips work next to objects and the table, so they get small spheres that stick out
+   of the geometry by at most 4 + 1 + 1 = 6 mm; the arm links get fewer, coarser ones.
+3. Surface. Every hull is triangulated finely (longest-edge bisection to edges <= the part's
+   `triangle_spacing`).
+4. Candidates. Grid points inside a piece (reach = inscribed distance in that piece + `max_bulge`)
+   and the centroid of every surface triangle (reach = `max_bulge`). A ball of the inscribed
+   radius lies inside the convex piece, so a candidate's ball sticks out by at most `max_bulge`.
+5. Greedy set cover of the surface triangles (by area): repeatedly take the candidate whose ball
+   holds the most still-open triangle area; a triangle closes once a chosen ball grown by `slack`
+   holds it. A ball is convex, so it holds a triangle exactly when it holds its three corners:
+   the test is exact, with no sampling gap.
+6. Radii. Every triangle goes to the chosen sphere that needs the least growth to hold it, and
+   each radius becomes its farthest assigned corner + `extra_margin`. So the whole hull surface
+   lies inside the spheres, and no sphere sticks out of its part's geometry by more than
+   `max_bulge + slack + extra_margin`.
 
 Only surfaces are covered: an obstacle that intersects a piece either crosses the piece's surface
 (then a sphere overlaps it) or lies entirely inside the robot link, which cannot happen for
 obstacles larger than a link.
+
+Fitting takes a few seconds, so the fitted arrays are cached in a small .npz under the user's
+cache folder (`$DATAFARM_CACHE_DIR`, else `$XDG_CACHE_HOME/datafarm`, else `~/.cache/datafarm`),
+keyed by a hash of the convex pieces (the model's collision geometry at the sampled openings),
+the configuration and the algorithm's version; `fit_spheres` always fits afresh.
 """
 
 from __future__ import annotations
 
 import copy
+import hashlib
 import itertools
-from dataclasses import dataclass
+import os
+from dataclasses import dataclass, field
 from functools import lru_cache
+from pathlib import Path
 from typing import Literal
 
 import mujoco
 import numpy as np
 import torch
-from scipy.spatial import ConvexHull
+from scipy import sparse
+from scipy.spatial import ConvexHull, cKDTree
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.robot.kinematics import LINK_BODIES
@@ -51,30 +74,70 @@ from datafarm.robot.limits import HOME, LIMITS
 from datafarm.robot.model import GRIPPER_ACTUATOR, GRIPPER_BODY, arm_dof_indices, arm_qpos_indices, mj_model
 
 GripperSpan = Literal["any", "open", "closed"]
+Part = Literal["arm", "palm", "linkage", "fingertip", "swept"]
+PARTS: tuple[Part, ...] = ("arm", "palm", "linkage", "fingertip", "swept")
+# Finger bodies that reach below the TCP (the 2F-85's followers and pads): fitted tightest.
+FINGERTIP_SUFFIXES = ("_follower", "_pad")
+# Bumped whenever the fitting algorithm changes, so stale cache files are never read.
+FIT_VERSION = 2
+
+
+@dataclass(frozen=True)
+class PartFit:
+    """How tightly one part of the robot is fitted, in metres (see the module docstring).
+
+    max_bulge: how far a candidate sphere may stick out of its convex piece
+    slack: growth a chosen sphere may take to swallow a nearby triangle instead of adding a sphere
+    grid_spacing: spacing of the interior candidate centres
+    triangle_spacing: longest edge of the surface triangles the spheres must hold
+    """
+
+    max_bulge: float
+    slack: float
+    grid_spacing: float
+    triangle_spacing: float
+
+    def __post_init__(self) -> None:
+        for name in ("max_bulge", "grid_spacing", "triangle_spacing"):
+            if not 0.0 < getattr(self, name) < 0.1:
+                raise ConfigError(f"PartFit.{name} must be in (0, 0.1) m, got {getattr(self, name)}")
+        if not 0.0 <= self.slack < 0.02:
+            raise ConfigError(f"PartFit.slack must be in [0, 0.02) m, got {self.slack}")
+        # A centroid is within 2/3 of the longest edge of every corner: a sphere of reach
+        # max_bulge on the centroid then always holds its own triangle, so the cover completes.
+        if 2.0 * self.triangle_spacing / 3.0 >= self.max_bulge:
+            raise ConfigError(
+                f"PartFit.triangle_spacing ({self.triangle_spacing}) must be < 1.5 * max_bulge"
+                f" ({self.max_bulge})"
+            )
 
 
 @dataclass(frozen=True)
 class SphereFitConfig:
-    """Knobs of the sphere generator, in metres (see the module docstring for the algorithm)."""
+    """Knobs of the sphere generator: one `PartFit` per part, and the shared ones (metres)."""
 
-    max_bulge: float = 0.02  # how far an arm-link sphere may stick out of its convex piece
-    gripper_max_bulge: float = 0.01  # the same for the gripper, which works close to objects
-    slack: float = 0.004  # growth allowed to swallow a leftover point instead of adding a sphere
-    cover_spacing: float = 0.01  # voxel size of the surface points the set cover must cover
-    grid_spacing: float = 0.01  # spacing of the interior candidate centres
-    triangle_spacing: float = 0.005  # max edge of the surface triangles the radii must contain
+    arm: PartFit = field(default_factory=lambda: PartFit(0.02, 0.004, 0.01, 0.012))
+    palm: PartFit = field(default_factory=lambda: PartFit(0.008, 0.002, 0.005, 0.008))  # 2F-85 housing
+    linkage: PartFit = field(default_factory=lambda: PartFit(0.01, 0.003, 0.005, 0.012))  # above the TCP
+    fingertip: PartFit = field(default_factory=lambda: PartFit(0.004, 0.001, 0.003, 0.005))  # pads, followers
+    swept: PartFit = field(default_factory=lambda: PartFit(0.01, 0.003, 0.006, 0.012))  # fingers in "any"
     extra_margin: float = 0.001  # added to every radius (MuJoCo's tolerances, finger sweep bow)
-    gripper_openings: int = 5  # finger postures from open to closed
+    gripper_openings: int = 5  # finger postures from open to closed ("any" sweeps between them)
 
     def __post_init__(self) -> None:
-        for name in ("max_bulge", "gripper_max_bulge", "cover_spacing", "grid_spacing", "triangle_spacing"):
-            if not 0.0 < getattr(self, name) < 0.1:
-                raise ConfigError(f"SphereFitConfig.{name} must be in (0, 0.1) m, got {getattr(self, name)}")
-        for name in ("slack", "extra_margin"):
-            if not 0.0 <= getattr(self, name) < 0.02:
-                raise ConfigError(f"SphereFitConfig.{name} must be in [0, 0.02) m, got {getattr(self, name)}")
+        for name in PARTS:
+            if not isinstance(getattr(self, name), PartFit):
+                raise ConfigError(
+                    f"SphereFitConfig.{name} must be a PartFit, got {type(getattr(self, name))}"
+                )
+        if not 0.0 <= self.extra_margin < 0.02:
+            raise ConfigError(f"SphereFitConfig.extra_margin must be in [0, 0.02) m, got {self.extra_margin}")
         if self.gripper_openings < 2:
             raise ConfigError(f"SphereFitConfig.gripper_openings must be >= 2, got {self.gripper_openings}")
+
+    def part(self, name: Part) -> PartFit:
+        fit: PartFit = getattr(self, name)
+        return fit
 
 
 @dataclass(frozen=True, eq=False)
@@ -199,30 +262,49 @@ def _geom_vertices_in_groups(model: mujoco.MjModel, qpos: np.ndarray) -> dict[in
     return out
 
 
-def _convex_pieces(gripper: GripperSpan, openings: int) -> list[tuple[int, np.ndarray]]:
-    """Every collision geom as (group index, vertices in the group frame (n, 3)) of a convex piece.
+@dataclass(frozen=True, eq=False)
+class Piece:
+    """One convex piece: its group (index into LINK_BODIES), part and vertices in the group frame (n, 3)."""
 
-    A finger geom (one that moves relative to "base") yields, for gripper="any", one piece per
-    pair of consecutive sampled openings: the hull of its vertices at both. For a motion that is
-    nearly a translation this hull contains every posture in between (the finger joints turn by
-    < 0.21 rad per step, so rotation bows the path by < 0.3 mm, inside `extra_margin`).
+    group: int
+    part: Part
+    vertices: np.ndarray
+
+
+def _part_of(model: mujoco.MjModel, groups: np.ndarray, body: int) -> Part:
+    """The part of a body: "palm" for the gripper body itself, "fingertip" for the followers and
+    pads, "linkage" for the other finger bodies (they move with the opening), else "arm"."""
+    if LINK_BODIES[groups[body]] != GRIPPER_BODY:
+        return "arm"
+    if body == model.body(GRIPPER_BODY).id:
+        return "palm"
+    return "fingertip" if model.body(body).name.endswith(FINGERTIP_SUFFIXES) else "linkage"
+
+
+def _convex_pieces(gripper: GripperSpan, openings: int) -> list[Piece]:
+    """Every collision geom as convex pieces (vertices in its group frame).
+
+    A finger geom yields, for gripper="any", one piece per pair of consecutive sampled openings:
+    the hull of its vertices at both. For a motion that is nearly a translation this hull holds
+    every posture in between (the finger joints turn by < 0.21 rad per step, so rotation bows the
+    path by < 0.3 mm, inside `extra_margin`).
     """
     model = _model()
     groups = _body_group(model)
     postures = gripper_postures(model, openings)
     postures = {"any": postures, "open": postures[:1], "closed": postures[-1:]}[gripper]
     snapshots = [_geom_vertices_in_groups(model, q) for q in postures]
-    owners = {model.body(n).id for n in LINK_BODIES}
-    pieces: list[tuple[int, np.ndarray]] = []
+    pieces: list[Piece] = []
     for g, verts in snapshots[0].items():
-        body = model.geom_bodyid[g]
-        moves = LINK_BODIES[groups[body]] == "base" and body not in owners
-        if moves and len(snapshots) > 1:
+        body = int(model.geom_bodyid[g])
+        part = _part_of(model, groups, body)
+        if part in ("linkage", "fingertip") and len(snapshots) > 1:
             pieces += [
-                (int(groups[body]), np.concatenate([a[g], b[g]])) for a, b in itertools.pairwise(snapshots)
+                Piece(int(groups[body]), "swept", np.concatenate([a[g], b[g]]))
+                for a, b in itertools.pairwise(snapshots)
             ]
         else:
-            pieces.append((int(groups[body]), verts))
+            pieces.append(Piece(int(groups[body]), part, verts))
     return pieces
 
 
@@ -250,120 +332,263 @@ def _refine(verts: np.ndarray, tris: np.ndarray, spacing: float) -> tuple[np.nda
     return verts, np.concatenate(done)
 
 
-def _hull_surface(hull: ConvexHull, spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """The hull's surface as small triangles with edges <= spacing: vertices (V, 3), triangles (T, 3)."""
+def _hull_triangles(hull: ConvexHull, spacing: float) -> np.ndarray:
+    """The hull's surface as triangles with edges <= spacing: corners (T, 3, 3)."""
     used = np.unique(hull.simplices)
     remap = np.zeros(len(hull.points), dtype=np.int64)
     remap[used] = np.arange(len(used))
-    return _refine(hull.points[used], remap[hull.simplices], spacing)
+    verts, tris = _refine(hull.points[used], remap[hull.simplices], spacing)
+    return verts[tris]
 
 
-def _interior_candidates(hulls: list[ConvexHull], spacing: float) -> tuple[np.ndarray, np.ndarray]:
-    """Grid points inside any piece and their inscribed radius in that piece, (n, 3), (n,)."""
-    lo = np.min([h.min_bound for h in hulls], axis=0)
-    hi = np.max([h.max_bound for h in hulls], axis=0)
-    axes = [np.arange(a + spacing / 2, b, spacing) for a, b in zip(lo, hi, strict=True)]
+def _interior_candidates(hull: ConvexHull, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Grid points inside the hull and their inscribed radius there, (n, 3), (n,).
+
+    The grid is offset by half a spacing from the hull's bounding box, so thin pieces (a 4 mm
+    pad wall) still get points near their middle plane.
+    """
+    lo, hi = hull.min_bound, hull.max_bound
+    axes = [np.arange(a, b, spacing) + ((b - a) % spacing) / 2 for a, b in zip(lo, hi, strict=True)]
     grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)  # (G, 3)
-    depth = np.zeros(len(grid))
-    for h in hulls:
-        # hull.equations hold unit outward normals n and offsets b: n.x + b <= 0 inside.
-        inside = -(grid @ h.equations[:, :3].T + h.equations[:, 3]).max(axis=1)  # (G,)
-        depth = np.maximum(depth, inside)
+    # hull.equations hold unit outward normals n and offsets b: n.x + b <= 0 inside.
+    depth = -(grid @ hull.equations[:, :3].T + hull.equations[:, 3]).max(axis=1)  # (G,)
     keep = depth > 0
     return grid[keep], depth[keep]
 
 
-def _voxel_subsample(points: np.ndarray, size: float) -> np.ndarray:
-    """One point per occupied voxel of edge `size` (the first in sorted voxel order). (m, 3)"""
-    cell = np.floor(points / size).astype(np.int64)
-    cell -= cell.min(axis=0)
-    key = (cell[:, 0] * (cell[:, 1].max() + 1) + cell[:, 1]) * (cell[:, 2].max() + 1) + cell[:, 2]
-    _, first = np.unique(key, return_index=True)
-    return points[np.sort(first)]
+def _triangle_area(corners: np.ndarray) -> np.ndarray:
+    """Areas of triangles (T, 3, 3) -> (T,)."""
+    return 0.5 * np.linalg.norm(
+        np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]), axis=-1
+    )
 
 
-def _pairwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Euclidean distances between rows of a (n, 3) and b (m, 3), (n, m), without an (n, m, 3) temporary."""
-    sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
-    return np.sqrt(np.maximum(sq, 0.0, out=sq), out=sq)
+def _holding_pairs(
+    centers: np.ndarray, reach: np.ndarray, corners: np.ndarray, chunk: int = 256
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sparse (candidate, triangle) pairs where the triangle's farthest corner is within `reach`.
 
-
-def _greedy_cover(dist: np.ndarray, reach: np.ndarray, slack: float) -> list[int]:
-    """Greedy set cover of points by candidate spheres; returns the chosen candidates in order.
-
-    dist: (C, M) candidate-to-point distances; reach: (C,) candidate radii. Each step takes the
-    candidate that contains the most still-open points; a point closes once it lies within
-    reach + slack of a chosen sphere (the final radii grow by at most `slack` to take it in).
-    Candidate m of the last M rows sits on point m, so every point can be closed.
+    centers: (C, 3), reach: (C,), corners: (T, 3, 3). Returns rows, cols, farthest-corner distance
+    (nnz,). KD-trees over the centroids, and chunks of candidates of similar reach, keep time and
+    memory near the number of kept pairs instead of C x T.
     """
-    covers = (dist <= reach[:, None]).astype(np.float32)  # (C, M)
-    near = dist <= (reach + slack)[:, None]  # (C, M)
-    open_ = np.ones(dist.shape[1], dtype=bool)
+    centroid = corners.mean(axis=1)  # (T, 3)
+    spread = float(np.linalg.norm(corners - centroid[:, None], axis=-1).max())
+    tree = cKDTree(centroid)
+    by_reach = np.argsort(reach, kind="stable")
+    out = [(np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))]
+    for start in range(0, len(centers), chunk):
+        idx = by_reach[start : start + chunk]
+        pairs = cKDTree(centers[idx]).sparse_distance_matrix(
+            tree, float(reach[idx].max()) + spread, output_type="ndarray"
+        )
+        rows, cols = idx[pairs["i"]], pairs["j"].astype(np.int64)
+        far = np.linalg.norm(corners[cols] - centers[rows][:, None], axis=-1).max(axis=1)  # (n,)
+        keep = far <= reach[rows]
+        out.append((rows[keep], cols[keep], far[keep]))
+    rows, cols, far = (np.concatenate(x) for x in zip(*out, strict=True))
+    return rows, cols, far
+
+
+def _outer_triangles(corners: np.ndarray, piece: np.ndarray, hulls: list[ConvexHull]) -> np.ndarray:
+    """Mask (T,) of the triangles not strictly inside another piece of the same rigid part.
+
+    A triangle inside another convex piece (all three corners inside it) is not on the boundary
+    of the union of the pieces, and only that boundary needs covering (module docstring).
+    Overlapping finger links and the swept finger pieces make this much of their surface.
+    """
+    keep = np.ones(len(corners), dtype=bool)
+    for k, h in enumerate(hulls):
+        lo, hi = h.min_bound, h.max_bound
+        in_box = ((corners >= lo) & (corners <= hi)).all(axis=(1, 2))  # (T,) cheap prefilter
+        idx = np.flatnonzero(keep & in_box & (piece != k))
+        if len(idx) == 0:
+            continue
+        pts = corners[idx].reshape(-1, 3)  # (3 n, 3)
+        depth = -(pts @ h.equations[:, :3].T + h.equations[:, 3]).max(axis=-1)  # (3 n,)
+        keep[idx[(depth.reshape(-1, 3) > 1e-6).all(axis=1)]] = False
+    return keep
+
+
+def _greedy_cover(
+    rows: np.ndarray, cols: np.ndarray, excess: np.ndarray, area: np.ndarray, n_cand: int
+) -> np.ndarray:
+    """Greedy weighted set cover of triangles; returns the chosen candidates in order.
+
+    rows, cols, excess: sparse (candidate, triangle) pairs and how far the farthest corner lies
+    beyond the candidate's reach (<= slack). Each step takes the candidate that fully holds the
+    most still-open area (excess <= 0); it closes every triangle it holds within reach + slack.
+    """
+    T = len(area)
+    holds = sparse.csr_matrix(((excess <= 0).astype(np.float64), (rows, cols)), shape=(n_cand, T))
+    closes = sparse.csr_matrix((np.ones(len(rows), dtype=bool), (rows, cols)), shape=(n_cand, T))
+    open_area = area.astype(np.float64).copy()
     chosen: list[int] = []
-    while open_.any():
-        best = int(np.argmax(covers @ open_.astype(np.float32)))
+    while open_area.any():
+        gain = holds @ open_area  # (C,)
+        best = int(np.argmax(gain))
+        assert gain[best] > 0, "a triangle no candidate holds"
         chosen.append(best)
-        open_ &= ~near[best]
-    return chosen
+        open_area[closes.indices[closes.indptr[best] : closes.indptr[best + 1]]] = 0.0
+    return np.array(chosen, dtype=np.int64)
 
 
-def _exact_radii(centers: np.ndarray, reach: np.ndarray, verts: np.ndarray, tris: np.ndarray) -> np.ndarray:
-    """Radii that make the spheres contain every triangle: (k,), 0 for spheres left with none.
+def _assigned_radii(
+    chosen: np.ndarray, rows: np.ndarray, cols: np.ndarray, far: np.ndarray, excess: np.ndarray, T: int
+) -> np.ndarray:
+    """Radii (k,) making the chosen spheres hold every triangle; 0 for spheres given none.
 
-    A ball is convex, so a triangle lies inside it exactly when its three corners do. Each
-    triangle goes to the sphere that needs the least growth beyond its reach to contain it.
+    Each triangle goes to the chosen sphere whose reach it exceeds least (every triangle has one
+    within slack, by the cover), and a radius is its farthest assigned corner.
     """
-    corner = _pairwise_distance(centers, verts)[:, tris].max(axis=-1)  # (k, T)
-    owner = np.argmin(corner - reach[:, None], axis=0)  # (T,)
-    radii = np.zeros(len(centers))
-    np.maximum.at(radii, owner, corner[owner, np.arange(tris.shape[0])])
+    slot = np.full(rows.max() + 1, -1)
+    slot[chosen] = np.arange(len(chosen))
+    mine = slot[rows] >= 0
+    r, c, f, e = slot[rows[mine]], cols[mine], far[mine], excess[mine]
+    order = np.lexsort((e, c))  # by triangle, then by excess
+    first = order[np.r_[True, c[order][1:] != c[order][:-1]]]
+    assert len(first) == T, "a triangle left uncovered"
+    radii = np.zeros(len(chosen))
+    np.maximum.at(radii, r[first], f[first])
     return radii
 
 
-def _fit_group(
-    vertex_sets: list[np.ndarray], bulge: float, slack: float, cfg: SphereFitConfig
+def _fit_part(
+    vertex_sets: list[np.ndarray], fit: PartFit, extra_margin: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Spheres covering the surfaces of the convex hulls of `vertex_sets`: centres (k, 3), radii (k,)."""
+    """Spheres holding the outer surface of the convex hulls of `vertex_sets`: centres (k, 3), radii (k,)."""
     hulls = [ConvexHull(v) for v in vertex_sets]
-    surfaces = [_hull_surface(h, cfg.triangle_spacing) for h in hulls]
-    offsets = np.cumsum([0] + [len(v) for v, _ in surfaces])
-    verts = np.concatenate([v for v, _ in surfaces])  # (V, 3)
-    tris = np.concatenate([t + o for (_, t), o in zip(surfaces, offsets[:-1], strict=True)])  # (T, 3)
-    points = _voxel_subsample(verts, cfg.cover_spacing)  # (M, 3)
-    inner, depth = _interior_candidates(hulls, cfg.grid_spacing)
-    centers = np.concatenate([inner, points])  # (C, 3): inside, and on the surface
-    reach = np.concatenate([depth, np.zeros(len(points))]) + bulge  # (C,)
-    chosen = _greedy_cover(_pairwise_distance(centers, points), reach, slack)
-    radii = _exact_radii(centers[chosen], reach[chosen], verts, tris)
+    surfaces = [_hull_triangles(h, fit.triangle_spacing) for h in hulls]
+    piece = np.concatenate([np.full(len(t), k) for k, t in enumerate(surfaces)])
+    corners = np.concatenate(surfaces)  # (T, 3, 3)
+    corners = corners[_outer_triangles(corners, piece, hulls)]
+    inner = [_interior_candidates(h, fit.grid_spacing) for h in hulls]
+    centers = np.concatenate([c for c, _ in inner])  # (C, 3)
+    reach = np.concatenate([d for _, d in inner]) + fit.max_bulge  # (C,)
+    rows, cols, far = _holding_pairs(centers, reach + fit.slack, corners)
+    # Triangles no interior candidate holds get a candidate on their centroid (which holds them).
+    orphan = np.setdiff1d(np.arange(len(corners)), cols[far <= reach[rows]])
+    extra = corners[orphan].mean(axis=1)  # (n, 3)
+    r2, c2, f2 = _holding_pairs(extra, np.full(len(extra), fit.max_bulge + fit.slack), corners)
+    rows, cols, far = np.r_[rows, r2 + len(centers)], np.r_[cols, c2], np.r_[far, f2]
+    centers, reach = np.r_[centers, extra], np.r_[reach, np.full(len(extra), fit.max_bulge)]
+    excess = far - reach[rows]  # (nnz,) <= slack
+    chosen = _greedy_cover(rows, cols, excess, _triangle_area(corners), len(centers))
+    radii = _assigned_radii(chosen, rows, cols, far, excess, len(corners))
     used = radii > 0
-    return centers[chosen][used], radii[used] + cfg.extra_margin
+    return centers[chosen][used], radii[used] + extra_margin
+
+
+def fit_spheres(gripper: GripperSpan = "any", config: SphereFitConfig | None = None) -> RobotSpheres:
+    """Fit the robot's spheres afresh (no cache); `robot_spheres` is the cached entry point."""
+    _check_span(gripper)
+    cfg = config or SphereFitConfig()
+    return _fit_pieces(_convex_pieces(gripper, cfg.gripper_openings), cfg)
+
+
+def _fit_pieces(pieces: list[Piece], cfg: SphereFitConfig) -> RobotSpheres:
+    index, centers, radii = [], [], []
+    for k in range(len(LINK_BODIES)):
+        for part in PARTS:
+            sets = [p.vertices for p in pieces if p.group == k and p.part == part]
+            if sets:
+                c, r = _fit_part(sets, cfg.part(part), cfg.extra_margin)
+                index.append(np.full(len(r), k))
+                centers.append(c)
+                radii.append(r)
+    return _as_spheres(np.concatenate(index), np.concatenate(centers), np.concatenate(radii))
+
+
+def _as_spheres(index: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> RobotSpheres:
+    return RobotSpheres(
+        link_index=torch.from_numpy(np.asarray(index, dtype=np.int64)),
+        centers_link=torch.from_numpy(np.asarray(centers, dtype=np.float64)),
+        radii=torch.from_numpy(np.asarray(radii, dtype=np.float64)),
+        link_names=LINK_BODIES,
+    )
+
+
+def _check_span(gripper: str) -> None:
+    if gripper not in ("any", "open", "closed"):
+        raise InputError(f"gripper must be 'any', 'open' or 'closed', got {gripper!r}")
+
+
+# ---------------------------------------------------------------- the cache
+
+
+def cache_dir() -> Path:
+    """Where fitted spheres are cached: $DATAFARM_CACHE_DIR, $XDG_CACHE_HOME/datafarm or ~/.cache/datafarm."""
+    if os.environ.get("DATAFARM_CACHE_DIR"):
+        return Path(os.environ["DATAFARM_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "datafarm"
+
+
+def _cache_key(gripper: GripperSpan, cfg: SphereFitConfig, pieces: list[Piece]) -> str:
+    """Hash of everything the fit depends on: the pieces' geometry, the config and FIT_VERSION."""
+    h = hashlib.sha256(f"{FIT_VERSION}|{gripper}|{cfg!r}".encode())
+    for p in pieces:
+        h.update(f"{p.group}{p.part}".encode())
+        h.update(np.ascontiguousarray(p.vertices, dtype=np.float64).tobytes())
+    return h.hexdigest()[:24]
+
+
+def _load_cached(path: Path) -> RobotSpheres | None:
+    try:
+        with np.load(path) as f:
+            return _as_spheres(f["link_index"], f["centers_link"], f["radii"])
+    except (OSError, KeyError, ValueError, AssertionError):
+        return None  # missing, unreadable or corrupt: fit again
+
+
+def _save_cached(path: Path, spheres: RobotSpheres) -> None:
+    """Write atomically (temp file + rename); a read-only cache folder only costs the next fit."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")
+        np.savez(
+            tmp,
+            link_index=spheres.link_index.numpy(),
+            centers_link=spheres.centers_link.numpy(),
+            radii=spheres.radii.numpy(),
+        )
+        os.replace(tmp, path)
+    except OSError:
+        pass
 
 
 @lru_cache(maxsize=8)
 def robot_spheres(gripper: GripperSpan = "any", config: SphereFitConfig | None = None) -> RobotSpheres:
-    """The robot's collision spheres, generated from the collision meshes (cached).
+    """The robot's collision spheres for a gripper state (cached in memory and on disk).
 
-    gripper: which finger postures the "base" group covers: "any" (every opening from open to
-    closed; conservative whatever the gripper does), "open" or "closed".
+    gripper: "open", "closed" or "any" (every opening; the default): see the module docstring
+    for which one a planner segment needs.
     """
-    if gripper not in ("any", "open", "closed"):
-        raise InputError(f"gripper must be 'any', 'open' or 'closed', got {gripper!r}")
+    _check_span(gripper)
     cfg = config or SphereFitConfig()
     pieces = _convex_pieces(gripper, cfg.gripper_openings)
-    index, centers, radii = [], [], []
-    for k in range(len(LINK_BODIES)):
-        gripper_group = LINK_BODIES[k] == GRIPPER_BODY
-        bulge = cfg.gripper_max_bulge if gripper_group else cfg.max_bulge
-        c, r = _fit_group([v for group, v in pieces if group == k], bulge, cfg.slack, cfg)
-        index.append(np.full(len(r), k))
-        centers.append(c)
-        radii.append(r)
-    return RobotSpheres(
-        link_index=torch.from_numpy(np.concatenate(index)).long(),
-        centers_link=torch.from_numpy(np.concatenate(centers)),
-        radii=torch.from_numpy(np.concatenate(radii)),
-        link_names=LINK_BODIES,
-    )
+    path = cache_dir() / f"spheres-{_cache_key(gripper, cfg, pieces)}.npz"
+    cached = _load_cached(path)
+    if cached is not None:
+        return cached
+    spheres = _fit_pieces(pieces, cfg)
+    _save_cached(path, spheres)
+    return spheres
+
+
+@lru_cache(maxsize=16)
+def _link_transform_matrix(spheres: RobotSpheres, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
+    """(L * 4, S) matrix A with A[4 l + i, s] = (centre_s, 1)[i] where sphere s is on link l, else 0.
+
+    With X[..., j, 4 l + i] = T_base_link[..., l, j, i], every sphere centre in the base frame is
+    (X @ A)[..., j, s]: one matrix product for all links, instead of a gather of a 4x4 frame per
+    sphere (slow and memory-hungry on a CPU) or a Python loop of small products per link.
+    """
+    L, S = len(spheres.link_names), spheres.num_spheres
+    homogeneous = torch.cat([spheres.centers_link, torch.ones(S, 1, dtype=torch.float64)], dim=1)  # (S, 4)
+    A = torch.zeros(L, 4, S, dtype=torch.float64)
+    A[spheres.link_index, :, torch.arange(S)] = homogeneous
+    return A.reshape(L * 4, S).to(dtype=dtype, device=device)
 
 
 def spheres_in_base(T_base_link: torch.Tensor, spheres: RobotSpheres) -> torch.Tensor:
@@ -377,16 +602,9 @@ def spheres_in_base(T_base_link: torch.Tensor, spheres: RobotSpheres) -> torch.T
         raise InputError(
             f"T_base_link must have shape (..., {n_links}, 4, 4), got {tuple(T_base_link.shape)}"
         )
-    c = spheres.centers_link.to(T_base_link)  # (S, 3), sorted by link
-    counts = torch.bincount(spheres.link_index, minlength=n_links).tolist()
-    # One small matmul per link (spheres are stored grouped by link): far faster on a CPU than
-    # gathering a 4x4 frame per sphere.
-    parts = [
-        c_l @ T_base_link[..., k, :3, :3].transpose(-1, -2) + T_base_link[..., k, None, :3, 3]
-        for k, c_l in enumerate(torch.split(c, counts))
-        if len(c_l)
-    ]
-    return torch.cat(parts, dim=-2)  # (..., S, 3)
+    A = _link_transform_matrix(spheres, T_base_link.dtype, T_base_link.device)  # (L * 4, S)
+    X = T_base_link[..., :3, :].transpose(-3, -2).reshape(*T_base_link.shape[:-3], 3, n_links * 4)
+    return (X @ A).transpose(-1, -2)  # (..., S, 3)
 
 
 # ---------------------------------------------------------------- self-collision pairs
