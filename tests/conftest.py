@@ -8,8 +8,13 @@ import datafarm  # noqa: F401  (first: it selects MuJoCo's offscreen GL backend 
 import mujoco
 import numpy as np
 import pytest
+import torch
 
 from datafarm.robot import mj_model
+
+# One intra-op torch thread for the whole session (fixtures of every scope included):
+# reproducible float results, and no oversubscription of a 2-core machine.
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

@@ -4,7 +4,6 @@ selection under the limits, the boundary-speed penalty and batching."""
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -36,14 +35,6 @@ from datafarm.robot import HOME, LIMITS
 from tests.reference.test_latent import _random_cost, trained  # noqa: F401  (module fixture)
 
 FS = 15.0
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def smooth_stroke(rng: np.random.Generator, n: int = 60, size: float = 0.4) -> np.ndarray:

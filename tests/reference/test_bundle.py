@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -21,14 +20,6 @@ from datafarm.reference.latent import LatentConfig, LatentGaussian
 from datafarm.reference.train_encoder import DescriptorNorm, EncoderTrainConfig
 from datafarm.robot import HOME
 from datafarm.trajectory.features import ChannelStats
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _model(seed: int = 0) -> ReferenceModel:

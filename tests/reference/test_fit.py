@@ -8,7 +8,6 @@ through the CLI, and c_traj separating reference motion from planner-like motion
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -51,14 +50,6 @@ TINY_ENCODER = EncoderTrainConfig(
     max_window=96,
 )  # fmt: skip
 TINY_LATENT = LatentConfig(segments_per_episode=2, percentile_segments_per_episode=4, crops=TINY_CROPS)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 @pytest.fixture(scope="module")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
 import torch
@@ -24,14 +22,6 @@ from datafarm.trajectory.features import ChannelStats
 from tests.reference.test_train_encoder import minjerk_episode
 
 FS = 15.0
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def _random_cost(seed: int, dtype: torch.dtype = torch.float64) -> TrajectoryCost:

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import numpy as np
 import pytest
 import torch
@@ -25,15 +23,6 @@ from datafarm.robot import HOME
 from datafarm.trajectory.descriptors import BAND_AND_SPECTRAL, DESCRIPTOR_GROUPS, DESCRIPTOR_NAMES
 
 FS = 15.0
-
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    """One intra-op thread: deterministic timing-independent results and no oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
 
 
 def minjerk_episode(rng: np.random.Generator, n_frames: tuple[int, int] = (60, 150)) -> np.ndarray:
