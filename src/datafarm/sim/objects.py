@@ -16,6 +16,7 @@ stroke) can pinch them: toys 9-11 cm long and 6 cm wide, a 25 cm plate, 18 cm bo
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -141,7 +142,7 @@ def capsule_between(p0: Vec3, p1: Vec3, radius: float) -> Primitive:
 
 
 @dataclass(frozen=True)
-class ObjectKind:
+class ObjectKind(abc.ABC):
     """Common interface of every object kind (subclasses add their geometry parameters)."""
 
     name: str
@@ -155,9 +156,9 @@ class ObjectKind:
         if not all(0.0 <= c <= 1.0 for c in self.rgba):
             raise InputError(f"object kind {self.name!r}: rgba must lie in [0, 1], got {self.rgba}")
 
+    @abc.abstractmethod
     def primitives(self) -> tuple[Primitive, ...]:
         """The object's geoms in its own frame."""
-        raise NotImplementedError
 
     @property
     def soft(self) -> bool:
