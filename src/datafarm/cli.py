@@ -116,6 +116,50 @@ def fit(
     )  # fmt: skip
 
 
+@app.command("generate")
+def generate_cmd(
+    task: str = typer.Option(..., "--task", help="Task: plate, tray or sort."),
+    mode: str = typer.Option("raw", "--mode", help="Planner mode (only raw is available so far)."),
+    n: int = typer.Option(20, "--n", min=1, help="Successful demonstrations to write."),
+    seed: int = typer.Option(0, "--seed", min=0, help="First generation seed."),
+    out: str = typer.Option(..., "--out", help="Dataset root (DIR/meta/info.json)."),
+    fmt: str = typer.Option("v21", "--format", help="LeRobot layout: v21 (openpi) or v30."),
+    model: str | None = typer.Option(None, "--model", help="ReferenceModel bundle (alignment modes)."),
+    no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
+    max_attempts: int | None = typer.Option(None, "--max-attempts", min=1, help="Seeds to try (4 n)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset already at --out."),
+) -> None:
+    """Generate demonstrations: scene -> TAMP plan -> MuJoCo execution -> rubric -> LeRobot dataset."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+    from rich.table import Table
+
+    from datafarm.pipeline.generate import check_mode, generate
+
+    check_mode(mode)  # before the progress bar opens
+    columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns) as bar:
+        job = bar.add_task(f"{task} ({mode}): successes", total=n)
+
+        def on_attempt(done: int, tried: int, rec: object) -> None:
+            bar.update(job, completed=done, description=f"{task} ({mode}): {tried} tried, successes")
+
+        summary = generate(
+            task, mode, n, seed, out, fmt, model, images=not no_images, progress=on_attempt,
+            max_attempts=max_attempts, overwrite=overwrite,
+        )  # fmt: skip
+    table = Table(title=f"datafarm generate {task} --mode {mode} -> {summary.root}")
+    table.add_column("item")
+    table.add_column("value", justify="right")
+    table.add_row("successes", f"{summary.successes} / {len(summary.attempts)} attempts")
+    for reason, count in sorted(summary.failures.items()):
+        table.add_row(f"failed: {reason}", str(count))
+    table.add_row("wall time", f"{summary.wall_seconds:.1f} s")
+    for stage, secs in summary.per_demo().items():
+        table.add_row(f"{stage} per demo", f"{secs:.2f} s")
+    Console().print(table)
+
+
 def run() -> None:
     """Console-script entry point: run the app, turning DatafarmError into one line and exit 2."""
     try:

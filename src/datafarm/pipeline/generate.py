@@ -1,0 +1,233 @@
+"""`datafarm generate`: scene -> TAMP plan -> MuJoCo execution with recording -> rubric -> LeRobot dataset.
+
+For generation seeds `seed, seed + 1, ...` (evaluation seeds are never used: `generation_seeds`
+raises before reaching them) each attempt samples the task's initial scene, plans it
+(`datafarm.planning.tamp.plan_task`), executes the timed plan in a fresh `Station` under joint
+impedance while recording at 15 Hz (`datafarm.sim.execute.execute`), and scores the recording's
+trace with the task's rubric. Only rubric successes are written to the dataset
+(`LeRobotWriter.add_episode`, committed atomically one by one); every failure is counted by
+reason ("no skeleton", "no placement", "no IK", "motion failure", "execution failure",
+"rubric failure") and logged with its detail. The run stops at `n` successes or after
+`max_attempts` attempts (default 4 n).
+
+Time is accounted per stage: plan (the planner), execute (physics and capture, minus
+rendering), render (the cameras), write (the dataset). The run configuration is saved beside
+the dataset as `DIR/meta/datafarm.json` (the writer's provenance file) and the per-attempt log
+as `DIR/meta/generate_log.jsonl`.
+
+Only `mode="raw"` exists so far: the alignment modes need the `datafarm.align` operators
+(endpoint selection, path optimisation) that plug into `plan_task`'s `endpoint_cost` and
+`extra_path_cost` seams.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from datafarm import __version__
+from datafarm.errors import ConfigError, InputError
+from datafarm.export.lerobot import DatasetSpec, LeRobotWriter
+from datafarm.planning.tamp import PlanFailure, PlannerConfig, plan_task
+from datafarm.sim.execute import ExecutionConfig, ExecutionResult, execute
+from datafarm.sim.recorder import IMAGE_FEATURES, RecorderConfig
+from datafarm.sim.station import Station
+from datafarm.tasks.rubric import score
+from datafarm.tasks.scenes import TASKS, generation_seeds, sample_scene
+
+log = logging.getLogger(__name__)
+
+MODES = ("raw", "no-joint", "no-style", "no-timing", "datafarm")
+FORMATS = {"v21": "v2.1", "v30": "v3.0"}
+STAGES = ("plan", "execute", "render", "write")
+
+
+@dataclass(frozen=True)
+class GenerateConfig:
+    """What one `generate` run does (see the module docstring)."""
+
+    task: str
+    mode: str = "raw"
+    n: int = 20
+    seed: int = 0
+    fmt: str = "v21"
+    images: bool = True
+    max_attempts: int | None = None
+    overwrite: bool = False
+    model: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.task not in TASKS:
+            raise InputError(f"--task must be one of {list(TASKS)}, got {self.task!r}")
+        if self.mode not in MODES:
+            raise InputError(f"--mode must be one of {list(MODES)}, got {self.mode!r}")
+        if self.fmt not in FORMATS:
+            raise InputError(f"--format must be one of {sorted(FORMATS)}, got {self.fmt!r}")
+        if self.n < 1:
+            raise InputError(f"--n must be >= 1, got {self.n}")
+        if self.max_attempts is not None and self.max_attempts < self.n:
+            raise ConfigError(f"max_attempts ({self.max_attempts}) must be >= n ({self.n})")
+
+    @property
+    def attempts(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 4 * self.n
+
+
+@dataclass(frozen=True)
+class AttemptRecord:
+    """One seed's outcome: "success" or a failure reason, its detail and seconds per stage."""
+
+    seed: int
+    outcome: str
+    detail: str
+    seconds: dict[str, float]
+    frames: int = 0
+
+
+@dataclass(frozen=True)
+class GenerateSummary:
+    """The run's result: successes, failures by reason, attempts, wall time and time per stage."""
+
+    task: str
+    mode: str
+    root: Path
+    successes: int
+    failures: dict[str, int]
+    attempts: tuple[AttemptRecord, ...]
+    wall_seconds: float
+    stage_seconds: dict[str, float] = field(default_factory=dict)
+
+    def per_demo(self) -> dict[str, float]:
+        """Seconds per successful demonstration, per stage (all attempts' time charged)."""
+        k = max(1, self.successes)
+        return {s: v / k for s, v in self.stage_seconds.items()}
+
+
+# ---------------------------------------------------------------- one attempt
+
+
+def _stage_times(plan_s: float, ex: ExecutionResult | None, write_s: float) -> dict[str, float]:
+    render = ex.render_seconds if ex is not None else 0.0
+    return {
+        "plan": plan_s,
+        "execute": (ex.wall_seconds - render) if ex is not None else 0.0,
+        "render": render,
+        "write": write_s,
+    }
+
+
+def attempt(
+    task: str,
+    seed: int,
+    writer: LeRobotWriter | None,
+    images: bool,
+    planner: PlannerConfig | None = None,
+    execution: ExecutionConfig | None = None,
+) -> AttemptRecord:
+    """Plan, execute, score and (on success, when `writer` is given) write one seed's demonstration."""
+    scene = sample_scene(task, seed)
+    t0 = time.perf_counter()
+    result = plan_task(scene, planner)
+    plan_s = time.perf_counter() - t0
+    if isinstance(result, PlanFailure):
+        return AttemptRecord(seed, result.reason, result.detail, _stage_times(plan_s, None, 0.0))
+    station = Station(scene.objects)
+    source = f"datafarm:{task}:raw:seed{seed:06d}"
+    ex = execute(station, result.plan, scene.instruction, source, execution, RecorderConfig(images=images))
+    if ex.failure is not None:
+        return AttemptRecord(seed, "execution failure", ex.failure.reason, _stage_times(plan_s, ex, 0.0))
+    rubric = score(task, ex.recording.trace)
+    if not rubric.success:
+        detail = "unmet subgoals: " + ", ".join(rubric.failed())
+        return AttemptRecord(seed, "rubric failure", detail, _stage_times(plan_s, ex, 0.0))
+    t1 = time.perf_counter()
+    if writer is not None:
+        writer.add_episode(ex.recording.episode, images=ex.recording.images)
+    write_s = time.perf_counter() - t1
+    rec = ex.recording
+    return AttemptRecord(seed, "success", "", _stage_times(plan_s, ex, write_s), rec.num_frames)
+
+
+# ---------------------------------------------------------------- the run
+
+
+def check_mode(mode: str) -> None:
+    """InputError for an unknown mode, ConfigError for the alignment modes (not available yet)."""
+    if mode not in MODES:
+        raise InputError(f"--mode must be one of {list(MODES)}, got {mode!r}")
+    if mode != "raw":
+        raise ConfigError(
+            f"--mode {mode}: the alignment modes are not available yet (datafarm.align has no "
+            "select_endpoint / optimize_path operators to plug into the planner); use --mode raw"
+        )
+
+
+def _provenance(cfg: GenerateConfig, planner: PlannerConfig) -> dict[str, Any]:
+    return {
+        "datafarm_version": __version__,
+        "command": "generate",
+        "config": asdict(cfg),
+        "planner": json.loads(json.dumps(asdict(planner), default=str)),
+    }
+
+
+def generate(
+    task: str,
+    mode: str = "raw",
+    n: int = 20,
+    seed: int = 0,
+    out: str | Path = "dataset",
+    fmt: str = "v21",
+    model: str | None = None,
+    images: bool = True,
+    progress: Callable[[int, int, AttemptRecord], None] | None = None,
+    max_attempts: int | None = None,
+    overwrite: bool = False,
+    planner: PlannerConfig | None = None,
+) -> GenerateSummary:
+    """Generate `n` successful demonstrations of `task` into the LeRobot dataset at `out`.
+
+    progress(successes, attempts, record) is called after every attempt. Raises InputError /
+    ConfigError on bad options (before anything is written) and DataError when `out` already
+    holds a dataset and `overwrite` is False.
+    """
+    check_mode(mode)
+    cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model)
+    pcfg = planner or PlannerConfig()
+    seeds = generation_seeds(cfg.attempts, seed)  # InputError if they would reach evaluation seeds
+    spec = DatasetSpec(
+        version=FORMATS[fmt],  # type: ignore[arg-type]
+        image_keys=tuple(IMAGE_FEATURES.values()) if images else (),
+        cartesian=True,
+        source_prefix="datafarm",
+    )
+    root = Path(out)
+    writer = LeRobotWriter(root, spec, overwrite=overwrite, provenance=_provenance(cfg, pcfg))
+    start = time.perf_counter()
+    records: list[AttemptRecord] = []
+    successes = 0
+    log_path = root / "meta" / "generate_log.jsonl"
+    with log_path.open("w") as log_file:
+        for s in seeds:
+            rec = attempt(task, s, writer, images, pcfg)
+            records.append(rec)
+            successes += rec.outcome == "success"
+            log_file.write(json.dumps(asdict(rec)) + "\n")
+            log_file.flush()
+            if rec.outcome != "success":
+                log.info("seed %d: %s: %s", s, rec.outcome, rec.detail)
+            if progress is not None:
+                progress(successes, len(records), rec)
+            if successes >= n:
+                break
+    failures = Counter(r.outcome for r in records if r.outcome != "success")
+    stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
+    return GenerateSummary(
+        task, mode, root, successes, dict(failures), tuple(records), time.perf_counter() - start, stages
+    )

@@ -1,0 +1,707 @@
+"""The TAMP orchestrator: scene -> skeletons -> placements -> grasps and endpoints -> motions -> timed plan.
+
+`plan_task(scene, config)` runs the raw TAMP baseline (TiPToP / cuTAMP style) end to end and
+returns a `TaskPlan` holding a `datafarm.sim.execute.TimedPlan`, or a `PlanFailure` naming why no
+plan was found. For each skeleton of the symbolic layer, shortest first:
+
+1. joint placements for every place action (`placements.joint_placements`), best first;
+2. for each pick/place pair, grasps of the object (`grasps.grasps_for`, filtered against the
+   object itself and required to keep the TCP `min_tcp_height` above the support, because the
+   2F-85's open pads reach ~2.0 cm and the open sphere set ~2.6 cm below the TCP), tried in a
+   fixed preference order (top-down first, then by tilt, then nearest the body's middle);
+3. IK candidates of the grasp pose and of its pi-twin; the *endpoint chooser* picks the grasp
+   configuration (raw: `endpoints.raw_choice`, the valid candidate of the given pose nearest the
+   current configuration; the alignment stage passes c_conf as `endpoint_cost`, which also admits
+   the twin). The place configuration is chosen the same way from the lift configuration, with
+   the grasp representative fixed. The four short moves around them (approach from the
+   pre-grasp, lift, place from the pre-place, retreat) are straight TCP lines tracked by damped
+   Gauss-Newton from the chosen configuration (`cartesian_track`), so the fingers descend on
+   their approach line;
+4. the motion segments, in order: transit (-> pre-grasp), approach, close, lift, transit
+   (-> pre-place), place, open, retreat, ..., and a final return to HOME. Each segment is the
+   straight joint-space line with a rest-to-rest quintic when that passes the check, otherwise
+   trajectory optimisation (`trajopt.plan_motion`, straight-line and via-point seeds, with the
+   RRT-Connect fallback and the `extra_path_cost` term). Why the straight line first: it is the
+   smoothness optimum for a collision-free segment, and for the short vertical moves it keeps
+   the TCP on its approach line; optimising it would change nothing but cost seconds;
+5. raw timing (`timing.time_scale`: limit-saturating uniform step, TiPToP's dilation 0.2) and the
+   fine-resolution check (`feasibility.check_trajectory`: position, velocity and acceleration
+   limits, robot vs scene, self, held object vs scene and arm) of the *timed* trajectory before
+   it is accepted. A segment that fails is a motion failure for that grasp; the next grasp, then
+   the next placement, then the next skeleton is tried.
+
+Collision sets per segment (`robot_spheres`): "open" for empty-hand transit and the approach;
+"any" (every opening) while holding or opening/closing. The grasped (or just placed) object is
+excluded from the scene during the short vertical segments (approach, lift, place, retreat), and
+so are the surfaces under the fingers there (its support or target region, the table, and in a
+bowl the pile the object is released onto): the
+"any" and "closed" sphere sets reach 3.8-4.6 cm below the TCP, below a legal grasp height, while
+the TCP height filter keeps the real pads above the support. While carrying, the object is
+attached to the TCP as spheres covering its bounding box (`feasibility.attached_box`),
+checked against the scene and the arm; its start support and target region are its `support`
+(ignored only within the release distance of either end).
+
+Failure reasons (`PlanFailure.reason`): "no skeleton", "no placement", "no IK", "motion failure".
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from datafarm.errors import ConfigError
+from datafarm.planning.endpoints import (
+    CostFn,
+    EndpointChoice,
+    EndpointConfig,
+    choose_endpoint,
+    ik_candidates,
+    raw_choice,
+    twin_pose,
+)
+from datafarm.planning.feasibility import AttachedObject, FeasibilityReport, attached_box, check_trajectory
+from datafarm.planning.geometry import Primitives, make_primitives, table_halfspace
+from datafarm.planning.grasps import (
+    GraspConfig,
+    GraspSet,
+    grasps_for,
+    lift_poses,
+    object_primitives,
+    pregrasp_poses,
+)
+from datafarm.planning.placements import PlacementConfig, joint_placements
+from datafarm.planning.rrt import RRTConfig
+from datafarm.planning.symbolic import (
+    TABLE,
+    Action,
+    Problem,
+    SearchConfig,
+    Skeleton,
+    plan_skeletons,
+    problem_from_scene,
+)
+from datafarm.planning.timing import TimingConfig, time_scale
+from datafarm.planning.trajopt import (
+    ExtraCost,
+    TrajOptConfig,
+    TrajOptResult,
+    optimize_trajectory,
+    plan_motion,
+    quintic,
+)
+from datafarm.robot.kinematics import fk
+from datafarm.robot.limits import HOME
+from datafarm.robot.spheres import RobotSpheres, robot_spheres
+from datafarm.sim.execute import ArmSegment, GripperStep, Step, TimedPlan
+from datafarm.tasks.scenes import SceneSpec
+
+FAILURE_REASONS = ("no skeleton", "no placement", "no IK", "motion failure")
+STAGES = ("skeleton", "placement", "grasp_ik", "motion", "timing_check")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """Settings of `plan_task` (metres, seconds).
+
+    min_tcp_height: smallest TCP height above the support at grasp and release (the open 2F-85
+        sphere set reaches 2.6 cm below the TCP). straight_waypoints: waypoints of a straight-line
+        segment before timing. max_skeletons / max_placements / max_grasps: how many of each are
+        tried before giving up (per skeleton / per pick). object_cell: cell size of the spheres that
+        cover a held object's bounding box. close_settle / open_settle: gripper step durations.
+    """
+
+    min_tcp_height: float = 0.027
+    straight_waypoints: int = 16
+    max_skeletons: int = 3
+    max_placements: int = 3
+    max_grasps: int = 4
+    object_cell: float = 0.02
+    close_settle: float = 0.8
+    open_settle: float = 0.6
+    seed: int = 0
+    grasp: GraspConfig = field(default_factory=GraspConfig)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
+    search: SearchConfig = field(default_factory=SearchConfig)
+    endpoint: EndpointConfig = field(default_factory=EndpointConfig)
+    trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
+    timing: TimingConfig = field(default_factory=TimingConfig)
+    rrt: RRTConfig = field(default_factory=lambda: RRTConfig(time_limit=10.0))
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.min_tcp_height <= 0.2:
+            raise ConfigError(
+                f"PlannerConfig.min_tcp_height must be in [0, 0.2] m, got {self.min_tcp_height}"
+            )
+        if self.straight_waypoints < 3:
+            raise ConfigError(f"PlannerConfig.straight_waypoints must be >= 3, got {self.straight_waypoints}")
+        for name in ("max_skeletons", "max_placements", "max_grasps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.005 <= self.object_cell <= 0.1:
+            raise ConfigError(f"PlannerConfig.object_cell must be in [0.005, 0.1] m, got {self.object_cell}")
+        if self.close_settle < 0 or self.open_settle < 0:
+            raise ConfigError("PlannerConfig: close_settle and open_settle must be >= 0 s")
+
+
+@dataclass(frozen=True)
+class SegmentRecord:
+    """One accepted arm segment: label, how it was made ("straight", "trajopt", "rrt"), its timed
+    duration (s) and feasibility report."""
+
+    label: str
+    method: str
+    duration: float
+    report: FeasibilityReport
+
+
+@dataclass(frozen=True, eq=False)
+class TaskPlan:
+    """A solved task: the executable plan, the skeleton it realises, per-segment records, the
+    chosen endpoints (label -> EndpointChoice) and the seconds spent in each stage."""
+
+    plan: TimedPlan
+    skeleton: Skeleton
+    segments: tuple[SegmentRecord, ...]
+    endpoints: tuple[tuple[str, EndpointChoice], ...]
+    stage_seconds: dict[str, float]
+
+    @property
+    def planning_seconds(self) -> float:
+        return float(sum(self.stage_seconds.values()))
+
+
+@dataclass(frozen=True)
+class PlanFailure:
+    """No plan: `reason` is one of FAILURE_REASONS; `detail` says where; stage seconds as above."""
+
+    reason: str
+    detail: str
+    stage_seconds: dict[str, float]
+
+
+class _MotionError(Exception):
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(detail)
+        self.reason, self.detail = reason, detail
+
+
+class _Clock:
+    """Accumulates wall time per stage."""
+
+    def __init__(self) -> None:
+        self.seconds = dict.fromkeys(STAGES, 0.0)
+
+    def add(self, stage: str, t0: float) -> None:
+        self.seconds[stage] += time.perf_counter() - t0
+
+
+# ---------------------------------------------------------------- scene geometry
+
+
+def _concat_primitives(parts: list[Primitives]) -> Primitives:
+    """One unbatched `Primitives` holding every part's columns (per type, in part order)."""
+    names = list(Primitives.__dataclass_fields__)
+    return Primitives(**{n: torch.cat([getattr(p, n) for p in parts], dim=0) for n in names})
+
+
+def _column_owners(parts: list[Primitives], owners: list[str]) -> list[str]:
+    """The owner of each column of `_concat_primitives(parts)` (columns are ordered by type)."""
+    out: list[str] = []
+    for k in range(5):
+        for p, o in zip(parts, owners, strict=True):
+            out += [o] * p.counts[k]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class SceneGeometry:
+    """The scene's primitives and, per column, the object that owns it (TABLE for the table)."""
+
+    prims: Primitives
+    owners: tuple[str, ...]
+
+    def mask(self, names: set[str]) -> Tensor:
+        """(P,) bool: the columns owned by any of `names`."""
+        return torch.tensor([o in names for o in self.owners], dtype=torch.bool)
+
+
+def scene_geometry(problem: Problem, poses: dict[str, np.ndarray], exclude: set[str]) -> SceneGeometry:
+    """Table half-space plus every object at `poses` (name -> T_world_obj (4, 4)) except `exclude`."""
+    parts = [make_primitives(halfspaces=[table_halfspace()])] if TABLE not in exclude else []
+    owners = [TABLE] if TABLE not in exclude else []
+    for name in problem.objects:
+        if name not in exclude:
+            parts.append(object_primitives(problem.kind(name), poses[name]))
+            owners.append(name)
+    return SceneGeometry(_concat_primitives(parts), tuple(_column_owners(parts, owners)))
+
+
+def held_object(
+    problem: Problem, obj: str, T_tcp_obj: np.ndarray, geo: SceneGeometry, support: set[str], cell: float
+) -> AttachedObject:
+    """The held object as spheres covering its bounding box, `support` columns gated at the ends."""
+    kind = problem.kind(obj)
+    hx, hy = kind.footprint_half_extents
+    T_obj_box = np.eye(4)
+    T_obj_box[2, 3] = kind.height / 2.0
+    att = attached_box(
+        torch.from_numpy(T_tcp_obj @ T_obj_box), torch.tensor([hx, hy, kind.height / 2.0]), cell
+    )
+    return AttachedObject(att.centers_tcp, att.radii, geo.mask(support))
+
+
+# ---------------------------------------------------------------- grasps and endpoints
+
+
+EndpointChooser = Callable[[Tensor, Tensor, Tensor, Tensor], EndpointChoice | None]
+
+
+def make_chooser(endpoint_cost: CostFn | None) -> EndpointChooser:
+    """The endpoint chooser of a grasp/place configuration: raw (nearest, no twin) when
+    `endpoint_cost` is None, else argmin of the cost over the pose's and its twin's candidates."""
+
+    def choose(q: Tensor, valid: Tensor, q_current: Tensor, is_twin: Tensor) -> EndpointChoice | None:
+        if endpoint_cost is None:
+            return raw_choice(q, valid, q_current, is_twin)
+        return choose_endpoint(q, valid, q_current, endpoint_cost, is_twin, allow_twin=True)
+
+    return choose
+
+
+def grasp_order(grasps: GraspSet) -> list[int]:
+    """Primary representatives (one per twin pair), top-down first, then by tilt, then by the
+    site's distance from the body's middle, then by height."""
+    T = grasps.T_obj_tcp
+    primary = [i for i in range(len(grasps)) if grasps.twin(i) is None or i < int(grasps.twin_index[i])]
+    return sorted(
+        primary,
+        key=lambda i: (
+            round(abs(float(grasps.tilt[i])), 6),
+            round(abs(float(T[i, 0, 3])), 6),
+            float(T[i, 2, 3]),
+        ),
+    )
+
+
+def _pose_residual(q: Tensor, T_target: Tensor) -> Tensor:
+    """(12,) position error (m) and rotation-matrix error of fk(q) (7,) against T_target (4, 4)."""
+    T = fk(q)
+    return torch.cat([T[:3, 3] - T_target[:3, 3], 0.1 * (T[:3, :3] - T_target[:3, :3]).reshape(-1)])
+
+
+def track_pose(q: Tensor, T_target: Tensor, iterations: int = 6, damping: float = 1e-6) -> Tensor:
+    """Damped Gauss-Newton from q (7,) towards T_target (4, 4): the nearby configuration reaching it."""
+    for _ in range(iterations):
+        r = _pose_residual(q, T_target)
+        J = torch.autograd.functional.jacobian(lambda x: _pose_residual(x, T_target), q)  # (12, 7)
+        dq = torch.linalg.solve(J.T @ J + damping * torch.eye(7, dtype=q.dtype), -J.T @ r)
+        q = q + dq
+    return q
+
+
+def cartesian_track(q0: Tensor, T0: Tensor, T1: Tensor, n: int, tol: float = 1e-3) -> np.ndarray | None:
+    """Waypoints (n, 7) that move the TCP on the straight line T0 -> T1 (same orientation) with a
+    rest-to-rest quintic progression, starting at q0 (fk(q0) = T0), each tracked from the one
+    before (so the arm stays on one IK branch); None when a pose is missed by more than `tol` m.
+
+    Why hand-written: the IK solver returns spread-out solutions, and joint-space lines between
+    two of them leave the TCP's line by millimetres, more than the 2F-85's clearance around a toy.
+    """
+    s = quintic(n, torch.float64)  # (n,)
+    q = [q0.double()]
+    for k in range(1, n):
+        T = T0.clone()
+        T[:3, 3] = T0[:3, 3] + s[k] * (T1[:3, 3] - T0[:3, 3])
+        q.append(track_pose(q[-1], T))
+        if float(torch.linalg.vector_norm(_pose_residual(q[-1], T)[:3])) > tol:
+            return None
+    return torch.stack(q).numpy()
+
+
+@dataclass(frozen=True, eq=False)
+class PickPlaceConfigs:
+    """One pick-and-place: the grasp used (index into the filtered set, T_obj_tcp (4, 4)), the
+    chosen grasp and place configurations, and the four short Cartesian paths (n, 7) around them:
+    approach (pregrasp -> grasp), lift, place (preplace -> place) and retreat."""
+
+    grasp_index: int
+    T_obj_tcp: np.ndarray
+    q: dict[str, Tensor]
+    paths: dict[str, np.ndarray]
+    choices: dict[str, EndpointChoice]
+
+
+def pick_place_configs(
+    T_world_obj: np.ndarray,
+    T_world_place: np.ndarray,
+    grasps: GraspSet,
+    g: int,
+    q_current: Tensor,
+    choose: EndpointChooser,
+    cfg: PlannerConfig,
+) -> PickPlaceConfigs | None:
+    """The configurations and short paths of a pick-and-place with grasp g, or None (no IK)."""
+    T_og = grasps.T_obj_tcp[g].double()
+    T_grasp = torch.from_numpy(T_world_obj) @ T_og  # (4, 4)
+    T_place = torch.from_numpy(T_world_place) @ T_og
+    cands = ik_candidates(torch.stack([T_grasp, T_place]), with_twin=True, config=cfg.endpoint)
+    grasp_choice = choose(cands.q[0], cands.valid[0], q_current, cands.is_twin)
+    if grasp_choice is None:
+        return None
+    twin = grasp_choice.twin
+    if twin:  # the twin representative: the same grasp turned by pi about the approach axis
+        T_grasp, T_place = twin_pose(T_grasp), twin_pose(T_place)
+    n = cfg.straight_waypoints
+    to_pre = cartesian_track(grasp_choice.q, T_grasp, pregrasp_poses(T_grasp, cfg.grasp.pregrasp_offset), n)
+    lift = cartesian_track(grasp_choice.q, T_grasp, lift_poses(T_grasp, cfg.grasp.lift_height), n)
+    if to_pre is None or lift is None:
+        return None
+    valid_place = cands.valid[1] & (cands.is_twin == twin)  # the representative is fixed by now
+    q_lift = torch.from_numpy(lift[-1])
+    place_choice = choose(cands.q[1], valid_place, q_lift, torch.zeros_like(cands.is_twin))
+    if place_choice is None:
+        return None
+    to_preplace = cartesian_track(place_choice.q, T_place, lift_poses(T_place, cfg.grasp.lift_height), n)
+    retreat = cartesian_track(place_choice.q, T_place, pregrasp_poses(T_place, cfg.grasp.pregrasp_offset), n)
+    if to_preplace is None or retreat is None:
+        return None
+    paths = {
+        "approach": to_pre[::-1].copy(),
+        "lift": lift,
+        "place": to_preplace[::-1].copy(),
+        "retreat": retreat,
+    }
+    q = {
+        "pregrasp": torch.from_numpy(to_pre[-1]), "grasp": grasp_choice.q.double(), "lift": q_lift,
+        "preplace": torch.from_numpy(to_preplace[-1]), "place": place_choice.q.double(),
+        "retreat": torch.from_numpy(retreat[-1]),
+    }  # fmt: skip
+    gi = int(grasps.twin_index[g]) if twin else g
+    T_used = grasps.T_obj_tcp[gi].double().numpy()
+    return PickPlaceConfigs(gi, T_used, q, paths, {"grasp": grasp_choice, "place": place_choice})
+
+
+# ---------------------------------------------------------------- motion segments
+
+
+@dataclass(frozen=True, eq=False)
+class SegmentSpec:
+    """What one arm segment needs: endpoints (7,), scene, held object, sphere set, label."""
+
+    label: str
+    q_start: Tensor
+    q_goal: Tensor
+    geo: SceneGeometry
+    spheres: RobotSpheres
+    attached: AttachedObject | None = None
+    holding: str | None = None
+    straight_only: bool = False
+    path: np.ndarray | None = None
+
+
+def straight_line(q0: Tensor, q1: Tensor, n: int) -> np.ndarray:
+    """Waypoints (n, 7) from q0 to q1 on a straight joint-space line with a rest-to-rest quintic."""
+    s = quintic(n, torch.float64)[:, None]  # (n, 1)
+    return (q0.double() + s * (q1.double() - q0.double())).numpy()
+
+
+def _check(
+    timed_t: np.ndarray, timed_q: np.ndarray, spec: SegmentSpec, cfg: PlannerConfig
+) -> FeasibilityReport:
+    return check_trajectory(
+        timed_q,
+        timed_t,
+        spec.geo.prims,
+        attached=spec.attached,
+        limits=cfg.timing.limits(),
+        spheres=spec.spheres,
+    )
+
+
+def _optimise(
+    spec: SegmentSpec, cfg: PlannerConfig, extra_path_cost: ExtraCost | None, optimise: bool
+) -> TrajOptResult:
+    """The default seeds (straight line, via-point lifts, bumps) checked as they are
+    (optimise=False, a cheap first try), or trajectory optimisation with the RRT fallback."""
+    if not optimise:
+        zero = dataclasses.replace(cfg.trajopt, iterations=0)
+        return optimize_trajectory(spec.q_start, spec.q_goal, spec.geo.prims, zero, attached=spec.attached)
+    return plan_motion(
+        spec.q_start, spec.q_goal, spec.geo.prims, cfg.trajopt, attached=spec.attached,
+        extra_cost=extra_path_cost, rrt_config=cfg.rrt,
+    )  # fmt: skip
+
+
+def plan_segment(
+    spec: SegmentSpec, cfg: PlannerConfig, extra_path_cost: ExtraCost | None, clock: _Clock
+) -> tuple[ArmSegment, SegmentRecord]:
+    """The timed, checked segment of `spec` (see the module docstring); _MotionError otherwise."""
+    t0 = time.perf_counter()
+    path = (
+        straight_line(spec.q_start, spec.q_goal, cfg.straight_waypoints) if spec.path is None else spec.path
+    )
+    timed = time_scale(path, cfg.timing)
+    report = _check(timed.t, timed.q, spec, cfg)
+    clock.add("timing_check", t0)
+    method = "straight"
+    if not report.feasible and not spec.straight_only:
+        for method, optimise in (("via_point", False), ("trajopt", True)):
+            t0 = time.perf_counter()
+            result = _optimise(spec, cfg, extra_path_cost, optimise)
+            clock.add("motion", t0)
+            if result.success:
+                t0 = time.perf_counter()
+                timed = time_scale(result.q.numpy(), cfg.timing)
+                report = _check(timed.t, timed.q, spec, cfg)
+                clock.add("timing_check", t0)
+                method = result.method if optimise else method
+                if report.feasible:
+                    break
+    if not report.feasible:
+        what = report.violation.describe() if report.violation else "infeasible"
+        raise _MotionError("motion failure", f"segment {spec.label!r}: {what}")
+    seg = ArmSegment(timed.t, timed.q, spec.label, spec.holding)
+    return seg, SegmentRecord(spec.label, method, float(timed.duration), report)
+
+
+# ---------------------------------------------------------------- one pick-and-place
+
+
+@dataclass
+class _State:
+    """Where everything is while a skeleton is being realised."""
+
+    q: Tensor
+    poses: dict[str, np.ndarray]
+    support: dict[str, str]
+    steps: list[Step] = field(default_factory=list)
+    records: list[SegmentRecord] = field(default_factory=list)
+    endpoints: list[tuple[str, EndpointChoice]] = field(default_factory=list)
+
+
+def _pile_below(problem: Problem, st: _State, region: str, cfg: PlannerConfig) -> set[str]:
+    """Objects already in `region` when it holds piles (a container at least
+    `placement.pile_depth` deep inside): a placed object may be released on top of them, so the
+    final place approach and the retreat ignore them like the region's floor."""
+    if region == TABLE:
+        return set()
+    kind = problem.kind(region)
+    depth = float(getattr(kind, "wall_height", 0.0)) - float(getattr(kind, "floor_thickness", 0.0))
+    if depth < cfg.placement.pile_depth:
+        return set()
+    return {o for o, r in st.support.items() if r == region}
+
+
+def _pick_place_specs(
+    problem: Problem,
+    st: _State,
+    obj: str,
+    region: str,
+    T_place: np.ndarray,
+    pp: PickPlaceConfigs,
+    cfg: PlannerConfig,
+) -> list[SegmentSpec | GripperStep]:
+    """The segments and gripper steps of one pick-and-place, in order."""
+    src = st.support[obj]
+    q = pp.q
+    T_tcp_obj = np.linalg.inv(pp.T_obj_tcp)
+    full = scene_geometry(problem, st.poses, set())
+    no_obj = scene_geometry(problem, st.poses, {obj, src, TABLE})
+    carry_geo = scene_geometry(problem, st.poses, {obj})
+    after = dict(st.poses) | {obj: T_place}
+    pile = _pile_below(problem, st, region, cfg)
+    place_geo = scene_geometry(problem, after, {obj, region, TABLE} | pile)
+    att = held_object(problem, obj, T_tcp_obj, carry_geo, {src, region}, cfg.object_cell)
+    att_lift = held_object(problem, obj, T_tcp_obj, no_obj, set(), cfg.object_cell)
+    att_place = held_object(problem, obj, T_tcp_obj, place_geo, set(), cfg.object_cell)
+    open_s, any_s = robot_spheres("open"), robot_spheres("any")
+    return [
+        SegmentSpec(f"transit_to_{obj}", st.q, q["pregrasp"], full, open_s),
+        SegmentSpec(
+            f"approach_{obj}",
+            q["pregrasp"],
+            q["grasp"],
+            no_obj,
+            open_s,
+            straight_only=True,
+            path=pp.paths["approach"],
+        ),
+        GripperStep(1.0, cfg.close_settle, f"grasp_{obj}", holding=obj),
+        SegmentSpec(
+            f"lift_{obj}", q["grasp"], q["lift"], no_obj, any_s, att_lift, obj, True, pp.paths["lift"]
+        ),
+        SegmentSpec(f"transit_{obj}_to_{region}", q["lift"], q["preplace"], carry_geo, any_s, att, obj),
+        SegmentSpec(
+            f"place_{obj}",
+            q["preplace"],
+            q["place"],
+            place_geo,
+            any_s,
+            att_place,
+            obj,
+            True,
+            pp.paths["place"],
+        ),
+        GripperStep(0.0, cfg.open_settle, f"release_{obj}"),
+        SegmentSpec(
+            f"retreat_{obj}",
+            q["place"],
+            q["retreat"],
+            place_geo,
+            any_s,
+            straight_only=True,
+            path=pp.paths["retreat"],
+        ),
+    ]
+
+
+def _realise_pick_place(
+    problem: Problem,
+    st: _State,
+    obj: str,
+    region: str,
+    T_place: np.ndarray,
+    choose: EndpointChooser,
+    extra_path_cost: ExtraCost | None,
+    cfg: PlannerConfig,
+    clock: _Clock,
+) -> None:
+    """Append one pick-and-place to `st`, trying grasps in order; _MotionError if none works."""
+    t0 = time.perf_counter()
+    kind = problem.kind(obj)
+    grasps = grasps_for(kind, robot_spheres("open"), cfg.grasp)
+    high = grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height
+    grasps = grasps.subset(high)
+    order = grasp_order(grasps)
+    clock.add("grasp_ik", t0)
+    tried, last = 0, _MotionError("no IK", f"pick({obj}): no grasp with IK for all six poses")
+    for g in order:
+        if tried >= cfg.max_grasps:
+            break
+        t0 = time.perf_counter()
+        pp = pick_place_configs(st.poses[obj], T_place, grasps, g, st.q, choose, cfg)
+        clock.add("grasp_ik", t0)
+        if pp is None:
+            continue
+        tried += 1
+        try:
+            steps, records = _plan_specs(
+                _pick_place_specs(problem, st, obj, region, T_place, pp, cfg), cfg, extra_path_cost, clock
+            )
+        except _MotionError as exc:
+            last = exc
+            continue
+        st.steps += steps
+        st.records += records
+        st.endpoints += [(f"{k}_{obj}", v) for k, v in pp.choices.items()]
+        st.q = pp.q["retreat"]
+        st.poses[obj] = T_place
+        st.support[obj] = region
+        return
+    raise last
+
+
+def _plan_specs(
+    specs: list[SegmentSpec | GripperStep],
+    cfg: PlannerConfig,
+    extra_path_cost: ExtraCost | None,
+    clock: _Clock,
+) -> tuple[list[Step], list[SegmentRecord]]:
+    steps: list[Step] = []
+    records: list[SegmentRecord] = []
+    for spec in specs:
+        if isinstance(spec, GripperStep):
+            steps.append(spec)
+            continue
+        seg, rec = plan_segment(spec, cfg, extra_path_cost, clock)
+        steps.append(seg)
+        records.append(rec)
+    return steps, records
+
+
+def _pairs(skeleton: Skeleton) -> list[tuple[Action, Action]]:
+    """(pick, place) pairs of a skeleton (every pick is followed by its place)."""
+    return [(skeleton[i], skeleton[i + 1]) for i in range(0, len(skeleton), 2)]
+
+
+def _realise_skeleton(
+    problem: Problem,
+    scene: SceneSpec,
+    skeleton: Skeleton,
+    T_places: np.ndarray,
+    choose: EndpointChooser,
+    extra_path_cost: ExtraCost | None,
+    cfg: PlannerConfig,
+    clock: _Clock,
+) -> _State:
+    """Every pick-and-place of `skeleton` with placements T_places (A, 4, 4), then HOME."""
+    st = _State(
+        q=torch.from_numpy(np.array(HOME)),
+        poses={n: np.asarray(problem.poses[n], dtype=np.float64) for n in problem.objects},
+        support={n: scene.support_of(n) for n in problem.objects},
+    )
+    for a, (pick, place) in enumerate(_pairs(skeleton)):
+        assert pick.name == "pick" and place.name == "place" and pick.obj == place.obj
+        _realise_pick_place(
+            problem, st, pick.obj, str(place.region), T_places[a], choose, extra_path_cost, cfg, clock
+        )
+    home = SegmentSpec(
+        "return_home",
+        st.q,
+        torch.from_numpy(np.array(HOME)),
+        scene_geometry(problem, st.poses, set()),
+        robot_spheres("open"),
+    )
+    steps, records = _plan_specs([home], cfg, extra_path_cost, clock)
+    st.steps += steps
+    st.records += records
+    return st
+
+
+def plan_task(
+    scene: SceneSpec,
+    config: PlannerConfig | None = None,
+    endpoint_cost: CostFn | None = None,
+    extra_path_cost: ExtraCost | None = None,
+) -> TaskPlan | PlanFailure:
+    """Plan `scene`'s task (see the module docstring): a `TaskPlan`, or a `PlanFailure` with its reason.
+
+    endpoint_cost(candidates (N, 7), q_current (7,)) -> (N,): None is the raw baseline; the
+    alignment stage passes c_conf. extra_path_cost(q (B, n, 7), t (B, n)) -> (B,) is added to the
+    trajectory optimiser's objective (the alignment stage's lambda_path c_traj).
+    """
+    cfg = config or PlannerConfig()
+    clock = _Clock()
+    choose = make_chooser(endpoint_cost)
+    t0 = time.perf_counter()
+    problem = problem_from_scene(scene)
+    skeletons = plan_skeletons(problem, cfg.search)[: cfg.max_skeletons]
+    clock.add("skeleton", t0)
+    if not skeletons:
+        return PlanFailure(
+            "no skeleton", f"{scene.task}/{scene.seed}: no skeleton reaches the goal", clock.seconds
+        )
+    failure = PlanFailure("no placement", "no skeleton had a feasible joint placement", clock.seconds)
+    for skeleton in skeletons:
+        t0 = time.perf_counter()
+        placements = joint_placements(problem, skeleton, cfg.placement, seed=cfg.seed)
+        clock.add("placement", t0)
+        for k in range(min(len(placements), cfg.max_placements)):
+            T_places = placements.T_world_obj[k].double().numpy()  # (A, 4, 4)
+            try:
+                st = _realise_skeleton(
+                    problem, scene, skeleton, T_places, choose, extra_path_cost, cfg, clock
+                )
+            except _MotionError as exc:
+                failure = PlanFailure(exc.reason, exc.detail, clock.seconds)
+                continue
+            return TaskPlan(
+                TimedPlan(tuple(st.steps)), skeleton, tuple(st.records), tuple(st.endpoints), clock.seconds
+            )
+    return PlanFailure(failure.reason, failure.detail, clock.seconds)

@@ -1,0 +1,96 @@
+"""`generate`: option checks, the failure accounting and run files, and (slow) a real dataset."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from datafarm.errors import ConfigError, InputError
+from datafarm.pipeline.generate import GenerateConfig, generate
+from datafarm.planning.tamp import PlannerConfig
+from datafarm.tasks.scenes import EVAL_SEED_START
+
+
+def test_alignment_modes_are_refused_with_a_clear_message(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="alignment modes are not available yet"):
+        generate("plate", mode="datafarm", n=1, out=tmp_path / "d")
+    assert not (tmp_path / "d").exists()
+
+
+def test_bad_options_are_input_errors(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="--task"):
+        GenerateConfig(task="stack")
+    with pytest.raises(InputError, match="--format"):
+        GenerateConfig(task="plate", fmt="v20")
+    with pytest.raises(InputError, match="generation seeds"):
+        generate("plate", n=2, seed=EVAL_SEED_START - 1, out=tmp_path / "d")
+
+
+def test_failures_are_counted_logged_and_the_config_saved(tmp_path: Path) -> None:
+    """A planner that can never find IK (TCP 20 cm above every grasp) fails every seed as 'no IK';
+    nothing is written but the run files, and each attempt is logged with its reason."""
+    torch.set_num_threads(1)
+    planner = PlannerConfig(min_tcp_height=0.2, max_skeletons=1, max_placements=1)
+    root = tmp_path / "d"
+    summary = generate("plate", n=1, seed=5, out=root, images=False, max_attempts=2, planner=planner)
+    assert summary.successes == 0
+    assert summary.failures == {"no IK": 2}
+    assert [r.seed for r in summary.attempts] == [5, 6]
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 0 and info["fps"] == 15
+    prov = json.loads((root / "meta" / "datafarm.json").read_text())
+    assert prov["config"]["task"] == "plate" and prov["config"]["mode"] == "raw"
+    assert prov["planner"]["min_tcp_height"] == 0.2
+    log = [json.loads(line) for line in (root / "meta" / "generate_log.jsonl").read_text().splitlines()]
+    assert [row["outcome"] for row in log] == ["no IK", "no IK"]
+    assert summary.stage_seconds["plan"] > 0 and summary.stage_seconds["write"] == 0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="datafarm.sim: the plush toys topple by themselves after ~4.3 s of simulation, "
+    "so no plan's execution meets the rubric yet",
+)
+def test_generate_writes_a_readable_dataset(tmp_path: Path) -> None:
+    from datafarm.reference.readers import read_episodes
+
+    torch.set_num_threads(1)
+    root = tmp_path / "plate"
+    summary = generate("plate", n=1, seed=0, out=root, images=True, max_attempts=3)
+    assert summary.successes == 1
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["fps"] == 15 and info["robot_type"] == "panda" and info["codebase_version"] == "v2.1"
+    feats = info["features"]
+    for key in ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left"):
+        assert feats[key]["dtype"] == "image" and feats[key]["shape"] == [180, 320, 3]
+    assert feats["joint_position"]["shape"] == [7] and feats["actions"]["shape"] == [8]
+    table = pq.read_table(root / "data" / "chunk-000" / "episode_000000.parquet")
+    T = table.num_rows
+    q = np.array(table.column("joint_position").to_pylist(), dtype=np.float32)
+    actions = np.array(table.column("actions").to_pylist(), dtype=np.float32)
+    assert q.shape == (T, 7) and actions.shape == (T, 8)
+    assert np.abs(actions[:, :7]).max() <= 1.0
+    t = np.array(table.column("timestamp").to_pylist())
+    np.testing.assert_allclose(np.diff(t), 1 / 15, atol=1e-4)
+    (ep,) = list(read_episodes(root))
+    assert ep.num_frames == T and ep.instruction == "Place the toys on the plate with no collisions"
+    np.testing.assert_allclose(ep.joint_position, q, atol=1e-6)
+
+
+def test_cli_generate_refuses_alignment_modes(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from datafarm.cli import app
+
+    result = CliRunner().invoke(
+        app, ["generate", "--task", "plate", "--mode", "no-style", "--out", str(tmp_path / "d")]
+    )
+    assert result.exit_code != 0
+    assert isinstance(result.exception, ConfigError)
+    assert "not available yet" in str(result.exception)
