@@ -107,11 +107,6 @@ def test_plate_plan_every_segment_is_feasible(plate_plan: TaskPlan) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="datafarm.sim: the plush toys topple by themselves after ~4.3 s of simulation "
-    "(arm held at HOME, no contact), before the first grasp of any plan",
-)
 def test_plate_plan_executes_and_meets_the_rubric(plate_plan: TaskPlan) -> None:
     from datafarm.sim.execute import execute
     from datafarm.sim.recorder import RecorderConfig

@@ -264,3 +264,17 @@ def test_cli_scene_writes_png(tmp_path) -> None:
     bad = CliRunner().invoke(app, ["scene", "--task", "stack", "--out", str(tmp_path / "x.png")])
     assert isinstance(bad.exception, InputError)
     assert not (tmp_path / "x.png").exists()
+
+
+def test_toys_stay_upright_while_the_arm_holds_home() -> None:
+    """Plush toys sit on a flat seat: left alone for 8 s they must not roll over (a capsule
+    body alone rests on a line and topples after ~4 s)."""
+    spec = sample_scene("plate", 0)
+    station = Station(spec.objects)
+    toys = [o.name for o in spec.objects if o.name != "plate"]
+    z_before = {n: station.data.body(n).xmat.reshape(3, 3)[:, 2].copy() for n in toys}
+    Controller(station).hold(np.asarray(HOME), 8.0)
+    for name in toys:
+        z_after = station.data.body(name).xmat.reshape(3, 3)[:, 2]
+        tilt_deg = np.degrees(np.arccos(np.clip(z_after @ z_before[name], -1.0, 1.0)))
+        assert tilt_deg < 2.0, f"{name} tilted {tilt_deg:.1f} deg"

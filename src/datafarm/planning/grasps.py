@@ -269,9 +269,10 @@ def object_primitives(
 
 def held_primitives(kind: ObjectKind) -> tuple[int, ...]:
     """Indices in `kind.primitives()` of the body part the fingers close on (toy: the body
-    capsule; banana: its two middle segments). The open fingers straddle it by design."""
+    capsule and the flat seat under it, the last primitive; banana: its two middle segments).
+    The open fingers straddle it by design."""
     if isinstance(kind, PlushToy):
-        return (0,)
+        return (0, len(kind.primitives()) - 1)
     if isinstance(kind, Banana):
         return (kind.segments // 2 - 1, kind.segments // 2)
     raise InputError(f"object kind {kind.name!r} is not movable: no grasps (containers never move)")

@@ -226,7 +226,10 @@ class PlushToy(ObjectKind):
         # The head sits on the front of the body, clear of the pads when grasped at the middle.
         head_c = (h + 0.85 * rh, 0.0, 2.0 * r + 0.2 * rh)
         head = Primitive("sphere", (rh,), head_c)
-        return (body, head, *self._decorations(head_c))
+        # A flat seat under the body: a capsule alone rests on a line and, with the head above
+        # its axis, rolls over like an inverted pendulum within seconds. Plush toys sit flat.
+        seat = Primitive("box", (h + 0.5 * r, 0.6 * r, 0.12 * r), (0.0, 0.0, 0.12 * r))
+        return (body, head, *self._decorations(head_c), seat)
 
     def _decorations(self, head_c: Vec3) -> tuple[Primitive, ...]:
         rh = self.head_radius
