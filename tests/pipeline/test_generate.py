@@ -52,11 +52,6 @@ def test_failures_are_counted_logged_and_the_config_saved(tmp_path: Path) -> Non
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="datafarm.sim: the plush toys topple by themselves after ~4.3 s of simulation, "
-    "so no plan's execution meets the rubric yet",
-)
 def test_generate_writes_a_readable_dataset(tmp_path: Path) -> None:
     from datafarm.reference.readers import read_episodes
 
