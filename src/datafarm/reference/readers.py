@@ -389,16 +389,29 @@ def _iter_v21(info: LeRobotInfo, fmap: FeatureMap, prefix: str) -> Iterator[tupl
         rel = info.data_path.format(episode_chunk=index // info.chunks_size, episode_index=index)
         path = info.root / rel
         table = _read_parquet(path, cols.names)
-        ep = _table_to_episode(
-            table,
-            cols,
-            path,
-            source=_episode_id(prefix, index),
-            instruction=_first_task(meta.get("tasks")),
-            tasks=tasks,
-        )
-        _check_length(meta.get("length"), ep, path)
-        yield ep, str(path)
+        yield _episode_from_meta(table, cols, path, prefix, index, meta, tasks), str(path)
+
+
+def _episode_from_meta(
+    table: pa.Table,
+    cols: _Columns,
+    path: Path,
+    prefix: str,
+    index: int,
+    meta: Mapping[str, Any],
+    tasks: Mapping[int, str],
+) -> Episode:
+    """The Episode of `index` from its rows and its metadata row, length-checked (both layouts)."""
+    ep = _table_to_episode(
+        table,
+        cols,
+        path,
+        source=_episode_id(prefix, index),
+        instruction=_first_task(meta.get("tasks")),
+        tasks=tasks,
+    )
+    _check_length(meta.get("length"), ep, path)
+    return ep
 
 
 def _check_length(declared: Any, ep: Episode, where: Path) -> None:
@@ -470,16 +483,7 @@ def _iter_v30(info: LeRobotInfo, fmap: FeatureMap, prefix: str) -> Iterator[tupl
         metas = {int(row["episode_index"]): row for row, _ in group}
         path = info.root / info.data_path.format(chunk_index=chunk, file_index=file)
         for index, table in _iter_episode_tables(path, [*cols.names, "episode_index"], set(metas)):
-            meta = metas[index]
-            ep = _table_to_episode(
-                table,
-                cols,
-                path,
-                source=_episode_id(prefix, index),
-                instruction=_first_task(meta.get("tasks")),
-                tasks=tasks,
-            )
-            _check_length(meta.get("length"), ep, path)
+            ep = _episode_from_meta(table, cols, path, prefix, index, metas[index], tasks)
             yield ep, str(path)
 
 
