@@ -12,6 +12,9 @@ from datafarm.planning.feasibility import (
     attached_box,
     check_trajectory,
     collision_times,
+    object_arm_distance,
+    object_arm_distance_broad,
+    object_centers,
     self_distance_broad,
 )
 from datafarm.planning.geometry import make_primitives, table_halfspace
@@ -150,6 +153,29 @@ def test_held_object_collision_and_support() -> None:
     t2, q2 = timed(joint_motion(1, lambda s: -0.3 * s), 1.0, n=20)  # lift away (shoulder back)
     lifted = check_trajectory(q2, t2, scene, attached=obj_on)
     assert "object_collision" not in kinds(lifted)
+
+
+def test_object_arm_broad_phase_keeps_every_near_pair() -> None:
+    """The broad phase returns the dense distances of every (config, object sphere, arm sphere) near entry."""
+    gen = torch.Generator().manual_seed(3)
+    T_tcp_obj = torch.eye(4, dtype=torch.float64)
+    T_tcp_obj[2, 3] = 0.05
+    obj = attached_box(T_tcp_obj, [0.15, 0.10, 0.03])  # a tray-sized box: ~100 spheres
+    q = torch.tensor(HOME_NP) + 0.8 * (torch.rand(300, 7, generator=gen, dtype=torch.float64) - 0.5)
+    q[:, 3] = torch.clamp(q[:, 3] - 1.0, min=LIMITS.q_min[3] + 0.05)  # fold the elbow toward the object
+    sph = robot_spheres("any")
+    T = fk_links(q)
+    centers, c_obj = spheres_in_base(T, sph), object_centers(T, obj)
+    ref = object_arm_distance(c_obj, centers, obj, sph)  # (N, K, A)
+    cutoff = 0.05
+    d, n, k, a = object_arm_distance_broad(c_obj, centers, obj, sph, cutoff)
+    torch.testing.assert_close(d, ref[n, k, a])
+    covered = torch.zeros_like(ref, dtype=torch.bool)
+    covered[n, k, a] = True
+    near = ref < cutoff
+    assert int(near.sum()) > 0  # the test configurations do bring the arm near the object
+    assert bool(covered[near].all())
+    assert len(d) < 0.5 * ref.numel()
 
 
 def test_attached_box_covers_the_box() -> None:

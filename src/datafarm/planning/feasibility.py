@@ -166,15 +166,54 @@ def object_scene_distance(
     return torch.where(ignore, torch.inf, d)
 
 
+def _arm_spheres(sph: RobotSpheres) -> Tensor:
+    """Indices (A,) of the robot spheres on OBJECT_CHECKED_LINKS."""
+    links = torch.tensor([sph.link_names.index(n) for n in OBJECT_CHECKED_LINKS])
+    return torch.isin(sph.link_index, links).nonzero()[:, 0]
+
+
 def object_arm_distance(
     centers: Tensor, robot_centers: Tensor, obj: AttachedObject, sph: RobotSpheres
 ) -> Tensor:
-    """Distances of object spheres (..., K, 3) to the arm spheres of OBJECT_CHECKED_LINKS: (..., K, A)."""
-    links = torch.tensor([sph.link_names.index(n) for n in OBJECT_CHECKED_LINKS])
-    arm = torch.isin(sph.link_index, links).nonzero()[:, 0].to(centers.device)  # (A,)
+    """Distances of object spheres (..., K, 3) to the arm spheres of OBJECT_CHECKED_LINKS: (..., K, A).
+
+    Dense and exact; the planner and the checker use `object_arm_distance_broad`, which gives the
+    same values for every entry that can be below its cutoff at a fraction of the cost.
+    """
+    arm = _arm_spheres(sph).to(centers.device)  # (A,)
     gap = centers[..., :, None, :] - robot_centers[..., None, arm, :]  # (..., K, A, 3)
     r = obj.radii.to(centers)[:, None] + sph.radii.to(centers)[arm][None, :]
     return torch.linalg.vector_norm(gap, dim=-1) - r
+
+
+def object_arm_distance_broad(
+    centers: Tensor, robot_centers: Tensor, obj: AttachedObject, sph: RobotSpheres, cutoff: float
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The entries of `object_arm_distance` that might be below `cutoff`, as flat lists.
+
+    centers: (N, K, 3) object sphere centres; robot_centers: (N, S, 3). Returns (d, n, k, a), each
+    (E,): the signed distance, the configuration, the object sphere and the arm sphere (index into
+    OBJECT_CHECKED_LINKS' spheres, as in the dense version). Broad phase: one bounding sphere of
+    the held object (centre = mean of its sphere centres, a rigid point of the object) against
+    every arm sphere; pairs whose bound is farther than `cutoff` are provably farther for every
+    object sphere and are skipped. A held box has hundreds of spheres (a tray ~280) and the arm
+    links rarely come near it, so the dense (N, K, A, 3) gap was most of a carrying segment's cost.
+    """
+    arm = _arm_spheres(sph).to(centers.device)  # (A,)
+    r_obj = obj.radii.to(centers)  # (K,)
+    r_arm = sph.radii.to(centers)[arm]  # (A,)
+    mean_tcp = obj.centers_tcp.mean(dim=0)
+    bound_r = float((torch.linalg.vector_norm(obj.centers_tcp - mean_tcp, dim=-1) + obj.radii).max())
+    rc = robot_centers[:, arm]  # (N, A, 3)
+    with torch.no_grad():
+        c_bound = centers.mean(dim=-2)  # (N, 3)
+        d_bound = torch.linalg.vector_norm(rc - c_bound[:, None, :], dim=-1) - bound_r - r_arm  # (N, A)
+        n, a = (d_bound < cutoff).nonzero(as_tuple=True)  # (E0,)
+    K = centers.shape[-2]
+    gap = centers[n] - rc[n, a][:, None, :]  # (E0, K, 3)
+    d = torch.linalg.vector_norm(gap, dim=-1) - r_obj[None, :] - r_arm[a][:, None]  # (E0, K)
+    k = torch.arange(K, device=centers.device).repeat(n.shape[0])
+    return d.reshape(-1), n.repeat_interleave(K), k, a.repeat_interleave(K)
 
 
 # ---------------------------------------------------------------- robot distances from sphere centres
@@ -428,11 +467,27 @@ def _chunk_collisions(
     if obj is not None:
         assert ends is not None
         c_obj = object_centers(T_base_link, obj)  # (N, K, 3)
-        d_obj = object_arm_distance(c_obj, centers, obj, sph)  # (N, K, A)
-        if prims.num:  # primitive columns first, then the arm spheres
-            d_obj = torch.cat([object_scene_distance(c_obj, obj, prims, *ends), d_obj], dim=-1)
-        acc.obj = min(acc.obj, float(d_obj.min()))
-        hit("object_collision", d_obj)
+        hits: list[Violation] = []  # the earliest of object-vs-scene and object-vs-arm is reported
+        if prims.num:
+            d_scene = object_scene_distance(c_obj, obj, prims, *ends)  # (N, K, P)
+            acc.obj = min(acc.obj, float(d_scene.min()))
+            first = _first_negative(d_scene, margin)
+            if first is not None:
+                n, i, j = first
+                t_hit = float(times[offset + n] - times[0])
+                hits.append(Violation("object_collision", t_hit, i, j, float(d_scene[first]), margin))
+        cutoff = max(margin, 0.0) + 0.05
+        d_arm, n_arm, k_arm, a_arm = object_arm_distance_broad(c_obj, centers, obj, sph, cutoff)
+        if d_arm.numel():
+            acc.obj = min(acc.obj, float(d_arm.min()))
+            bad = (d_arm < margin).nonzero()[:, 0]
+            if bad.numel():  # arm columns follow the P primitive columns
+                e = int(bad[torch.argmin(n_arm[bad])])
+                t_hit = float(times[offset + int(n_arm[e])] - times[0])
+                k, other = int(k_arm[e]), prims.num + int(a_arm[e])
+                hits.append(Violation("object_collision", t_hit, k, other, float(d_arm[e]), margin))
+        if hits:
+            found.append(min(hits, key=lambda v: v.time))
     return found
 
 

@@ -34,7 +34,7 @@ from torch import Tensor
 from datafarm.errors import ConfigError
 from datafarm.planning.feasibility import (
     AttachedObject,
-    object_arm_distance,
+    object_arm_distance_broad,
     object_centers,
     object_scene_distance,
     scene_distance_from_centers,
@@ -113,10 +113,11 @@ def clearance(
         if attached is not None:
             assert ends is not None
             c = object_centers(T_base_link, attached)
-            d = object_arm_distance(c, centers, attached, sph).flatten(1)
+            d_arm, n_arm, _, _ = object_arm_distance_broad(c, centers, attached, sph, horizon)
+            out = out.scatter_reduce(0, n_arm, d_arm, "amin")
             if prims.num:
-                d = torch.cat([d, object_scene_distance(c, attached, prims, *ends).flatten(1)], dim=1)
-            out = torch.minimum(out, d.amin(dim=1))
+                d = object_scene_distance(c, attached, prims, *ends).flatten(1)
+                out = torch.minimum(out, d.amin(dim=1))
     return out.numpy()
 
 

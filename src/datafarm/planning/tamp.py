@@ -95,7 +95,7 @@ from datafarm.planning.trajopt import (
     plan_motion,
     quintic,
 )
-from datafarm.robot.kinematics import fk
+from datafarm.robot.kinematics import fk, jacobian
 from datafarm.robot.limits import HOME
 from datafarm.robot.spheres import RobotSpheres, robot_spheres
 from datafarm.sim.execute import ArmSegment, GripperStep, Step, TimedPlan
@@ -295,13 +295,24 @@ def _pose_residual(q: Tensor, T_target: Tensor) -> Tensor:
     return torch.cat([T[:3, 3] - T_target[:3, 3], 0.1 * (T[:3, :3] - T_target[:3, :3]).reshape(-1)])
 
 
-def track_pose(q: Tensor, T_target: Tensor, iterations: int = 6, damping: float = 1e-6) -> Tensor:
-    """Damped Gauss-Newton from q (7,) towards T_target (4, 4): the nearby configuration reaching it."""
+def track_pose(
+    q: Tensor, T_target: Tensor, iterations: int = 6, damping: float = 1e-6, w_rot: float = 0.1
+) -> Tensor:
+    """Damped Gauss-Newton from q (7,) towards T_target (4, 4): the nearby configuration reaching it.
+
+    Residual (6,): the TCP position error (m) and w_rot times its orientation error
+    0.5 sum_i r_i x r*_i (the rotation vector for small errors, r_i and r*_i the columns of the
+    current and target rotations), with the analytic geometric Jacobian (`robot.jacobian`).
+    """
+    W = torch.tensor([1.0, 1.0, 1.0, w_rot, w_rot, w_rot], dtype=q.dtype)[:, None]  # (6, 1)
     for _ in range(iterations):
-        r = _pose_residual(q, T_target)
-        J = torch.autograd.functional.jacobian(lambda x: _pose_residual(x, T_target), q)  # (12, 7)
-        dq = torch.linalg.solve(J.T @ J + damping * torch.eye(7, dtype=q.dtype), -J.T @ r)
-        q = q + dq
+        T = fk(q)
+        e_pos = T_target[:3, 3] - T[:3, 3]
+        e_rot = 0.5 * torch.linalg.cross(T[:3, :3], T_target[:3, :3], dim=0).sum(dim=1)
+        e = torch.cat([e_pos, e_rot])[:, None] * W  # (6, 1)
+        J = jacobian(q) * W  # (6, 7)
+        dq = torch.linalg.solve(J.T @ J + damping * torch.eye(7, dtype=q.dtype), J.T @ e)
+        q = q + dq[:, 0]
     return q
 
 

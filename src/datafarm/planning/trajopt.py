@@ -58,7 +58,7 @@ from datafarm.planning.feasibility import (
     AttachedObject,
     FeasibilityReport,
     check_trajectory,
-    object_arm_distance,
+    object_arm_distance_broad,
     object_centers,
     object_scene_distance,
     scene_distance_from_centers,
@@ -267,7 +267,11 @@ def collision_terms(q: Tensor, p: Problem) -> tuple[Tensor, Tensor, Tensor]:
     if p.attached is not None:
         assert p.ends is not None
         c = object_centers(T_base_link, p.attached)  # (B, M, K, 3)
-        c_obj = _hinge(object_arm_distance(c, centers, p.attached, p.spheres), cfg.margin).sum(1)
+        d_arm, n_arm, _, _ = object_arm_distance_broad(
+            c.reshape(B * M, -1, 3), centers.reshape(B * M, -1, 3), p.attached, p.spheres, cfg.margin
+        )  # (E,)
+        pen_obj = torch.relu((cfg.margin - d_arm) / cfg.margin).square()
+        c_obj = q.new_zeros(B).index_add(0, torch.div(n_arm, M, rounding_mode="floor"), pen_obj)
         if p.prims.num:
             d = object_scene_distance(c, p.attached, p.prims, *p.ends)
             c_obj = c_obj + _hinge(d, cfg.margin).sum(1)
