@@ -15,6 +15,8 @@ from datafarm.planning.feasibility import (
     object_arm_distance,
     object_arm_distance_broad,
     object_centers,
+    robot_scene_hits,
+    scene_distance_from_centers,
     self_distance_broad,
 )
 from datafarm.planning.geometry import make_primitives, table_halfspace
@@ -176,6 +178,31 @@ def test_object_arm_broad_phase_keeps_every_near_pair() -> None:
     assert int(near.sum()) > 0  # the test configurations do bring the arm near the object
     assert bool(covered[near].all())
     assert len(d) < 0.5 * ref.numel()
+
+
+def test_scene_broad_phase_matches_the_dense_check() -> None:
+    """Same smallest near distance and same earliest contact as the dense (N, S, P) evaluation."""
+    from datafarm.planning.geometry import make_primitives
+
+    gen = torch.Generator().manual_seed(5)
+    p_tcp = fk(torch.tensor(HOME_NP))[:3, 3]
+    x, y, z = (float(v) for v in p_tcp)
+    boxes = [box([x + dx, y + dy, z - 0.12], [0.04, 0.03, 0.05]) for dx, dy in ((0.0, 0.0), (0.1, 0.2))]
+    scene = make_primitives(boxes=boxes, halfspaces=[table_halfspace()])
+    q = torch.tensor(HOME_NP) + 0.6 * (torch.rand(400, 7, generator=gen, dtype=torch.float64) - 0.5)
+    sph = robot_spheres("open")
+    centers = spheres_in_base(fk_links(q), sph)
+    dense = scene_distance_from_centers(centers, sph, scene)  # (N, S, P)
+    for margin in (0.0, 0.02):
+        hit = robot_scene_hits(centers, sph, scene, margin)
+        near = dense[dense < margin + 0.05]
+        assert near.numel() > 0
+        assert hit.d_min == pytest.approx(float(near.min()))
+        bad = (dense < margin).flatten(1).any(dim=1)
+        assert bool(bad.any())  # some sampled configurations do collide
+        assert hit.first is not None and hit.first[0] == int(bad.nonzero()[0, 0])
+        n, i, j, d = hit.first
+        assert d == pytest.approx(float(dense[n, i, j])) and d < margin
 
 
 def test_attached_box_covers_the_box() -> None:

@@ -62,13 +62,19 @@ class Candidates:
 class EndpointChoice:
     """The chosen candidate: its index, configuration q (7,), whether it belongs to the twin
     pose, the cost of every candidate (N,) (+inf where not admitted) and their ranks (N,)
-    (0 = the chosen one, by increasing cost; -1 where not admitted)."""
+    (0 = the chosen one, by increasing cost; -1 where not admitted). For the alignment record
+    it also keeps what it chose from: the candidates (N, 7), their validity and twin flags (N,)
+    and the current configuration (7,)."""
 
     index: int
     q: Tensor
     twin: bool
     cost: Tensor
     ranks: Tensor
+    candidates: Tensor | None = None
+    valid: Tensor | None = None
+    is_twin: Tensor | None = None
+    q_current: Tensor | None = None
 
 
 def twin_pose(T: Tensor) -> Tensor:
@@ -160,7 +166,7 @@ def choose_endpoint(
     ranks[order] = torch.arange(order.numel())
     ranks = torch.where(admitted, ranks, -1)
     i = int(order[0])
-    return EndpointChoice(i, candidates[i], bool(twin[i]), c, ranks)
+    return EndpointChoice(i, candidates[i], bool(twin[i]), c, ranks, candidates, valid, twin, q_current)
 
 
 def raw_choice(

@@ -40,7 +40,7 @@ from torch import Tensor
 
 from datafarm.errors import InputError
 from datafarm.planning.collision import TABLE_MOUNTED_LINKS
-from datafarm.planning.geometry import Kind, Primitives, sphere_distances
+from datafarm.planning.geometry import Kind, Primitives, bounding_spheres, select_columns, sphere_distances
 from datafarm.planning.timing import Interp, TimedTrajectory
 from datafarm.robot.kinematics import chain_arrays, fk_links
 from datafarm.robot.limits import LIMITS, JointLimits
@@ -296,6 +296,99 @@ def self_distance_broad(centers: Tensor, sph: RobotSpheres, margin: float) -> tu
     return torch.linalg.vector_norm(gap, dim=-1) - radii[pairs[:, 0]] - radii[pairs[:, 1]], n, k
 
 
+# ---------------------------------------------------------------- broad phase against the scene
+
+BROAD_CUTOFF = 0.05  # m: pairs whose bounds are farther than margin + this are not resolved
+
+
+def bound_distances(centers: Tensor, radii: Tensor | float, prims: Primitives) -> Tensor:
+    """Lower bounds of the distances from spheres (N, M, 3) with radii (M,) (or one radius) to the
+    scene's primitives: (N, M, P). Exact for half-spaces, through enclosing spheres for the rest."""
+    pc, pr = bounding_spheres(prims)
+    r = torch.as_tensor(radii, dtype=centers.dtype)
+    r = r[None, :, None] if r.ndim == 1 else r
+    d = torch.linalg.vector_norm(centers[:, :, None, :] - pc.to(centers), dim=-1) - pr.to(centers) - r
+    plane = prims.kinds == Kind.HALFSPACE
+    if bool(plane.any()):
+        normal, offset = prims.plane_normal.to(centers), prims.plane_offset.to(centers)
+        d_plane = torch.einsum("nmk,hk->nmh", centers, normal) - offset - r
+        d[..., plane] = d_plane
+    return d
+
+
+@dataclass
+class _Hit:
+    """Smallest distance seen and the earliest entry below the margin: (config, row, column, d)."""
+
+    d_min: float = math.inf
+    first: tuple[int, int, int, float] | None = None
+
+    def add(self, d: Tensor, rows: Tensor, cols_i: Tensor, cols_j: Tensor, margin: float) -> None:
+        """d (R, I', J') over configurations `rows`, row indices cols_i, column indices cols_j."""
+        if not d.numel():
+            return
+        self.d_min = min(self.d_min, float(d.min()))
+        bad = (d < margin).nonzero()
+        if bad.numel():
+            k = int(torch.argmin(rows[bad[:, 0]]))
+            a, i, j = (int(v) for v in bad[k])
+            n = int(rows[a])
+            if self.first is None or n < self.first[0]:
+                self.first = (n, int(cols_i[i]), int(cols_j[j]), float(d[a, i, j]))
+
+
+def robot_scene_hits(
+    centers: Tensor, sph: RobotSpheres, prims: Primitives, margin: float, cutoff: float = BROAD_CUTOFF
+) -> _Hit:
+    """Robot spheres (N, S, 3) vs the scene through a per-link broad phase.
+
+    Each link's bounding sphere is tested against each primitive's; for every link, only the
+    configurations and primitives whose bounds come within margin + cutoff are evaluated exactly
+    (that link's spheres only). The result equals the dense `scene_distance_from_centers` check for
+    every entry below margin + cutoff. Why: the scene has 20-70 primitives (the plate and bowls
+    are box compounds) and most of them are far from most links, so the dense (N, S, P) check was
+    most of the planner's time.
+    """
+    b = _link_bounds(sph)
+    link_c = torch.einsum("ls,nsk->nlk", b.member.to(centers), centers)  # (N, L, 3)
+    near = bound_distances(link_c, b.radius.to(centers), prims) < margin + cutoff  # (N, L, P)
+    mount = table_mount_mask(sph, prims)  # (S, P)
+    hit = _Hit()
+    for link in range(len(sph.link_names)):
+        rows = near[:, link].any(dim=1).nonzero()[:, 0]
+        if not rows.numel():
+            continue
+        cols = near[rows, link].any(dim=0).nonzero()[:, 0]
+        s_idx = (sph.link_index == link).nonzero()[:, 0]
+        d = sphere_distances(
+            centers[rows][:, s_idx], sph.radii.to(centers)[s_idx], select_columns(prims, cols)
+        )
+        d = torch.where(mount[s_idx][:, cols], torch.inf, d)
+        hit.add(d, rows, s_idx, cols, margin)
+    return hit
+
+
+def object_scene_hits(
+    c_obj: Tensor, obj: AttachedObject, prims: Primitives, ends: tuple[Tensor, Tensor], margin: float,
+    cutoff: float = BROAD_CUTOFF,
+) -> _Hit:  # fmt: skip
+    """Held-object spheres (N, K, 3) vs the scene through the object's bounding sphere (as above)."""
+    mean_tcp = obj.centers_tcp.mean(dim=0)
+    bound_r = float((torch.linalg.vector_norm(obj.centers_tcp - mean_tcp, dim=-1) + obj.radii).max())
+    c_bound = c_obj.mean(dim=-2, keepdim=True)  # (N, 1, 3)
+    near = bound_distances(c_bound, bound_r, prims)[:, 0] < margin + cutoff  # (N, P)
+    hit = _Hit()
+    rows = near.any(dim=1).nonzero()[:, 0]
+    if not rows.numel():
+        return hit
+    cols = near[rows].any(dim=0).nonzero()[:, 0]
+    support = obj.support[cols] if obj.support is not None else None
+    sub = AttachedObject(obj.centers_tcp, obj.radii, support, obj.release_distance)
+    d = object_scene_distance(c_obj[rows], sub, select_columns(prims, cols), *ends)  # (R, K, C)
+    hit.add(d, rows, torch.arange(c_obj.shape[1]), cols, margin)
+    return hit
+
+
 # ---------------------------------------------------------------- the report
 
 
@@ -452,9 +545,13 @@ def _chunk_collisions(
             found.append(Violation(kind, float(times[offset + n] - times[0]), i, j, float(d[first]), margin))
 
     if prims.num:
-        d = scene_distance_from_centers(centers, sph, prims)  # (N, S, P)
-        acc.scene = min(acc.scene, float(d.min()))
-        hit("scene_collision", d)
+        scene = robot_scene_hits(centers, sph, prims, margin)
+        acc.scene = min(acc.scene, scene.d_min)
+        if scene.first is not None:
+            n, i, j, d_ij = scene.first
+            found.append(
+                Violation("scene_collision", float(times[offset + n] - times[0]), i, j, d_ij, margin)
+            )
     d_self, n_self, k_self = self_distance_broad(centers, sph, max(margin, 0.0) + 0.05)
     if d_self.numel():
         acc.self_ = min(acc.self_, float(d_self.min()))
@@ -469,13 +566,13 @@ def _chunk_collisions(
         c_obj = object_centers(T_base_link, obj)  # (N, K, 3)
         hits: list[Violation] = []  # the earliest of object-vs-scene and object-vs-arm is reported
         if prims.num:
-            d_scene = object_scene_distance(c_obj, obj, prims, *ends)  # (N, K, P)
-            acc.obj = min(acc.obj, float(d_scene.min()))
-            first = _first_negative(d_scene, margin)
-            if first is not None:
-                n, i, j = first
-                t_hit = float(times[offset + n] - times[0])
-                hits.append(Violation("object_collision", t_hit, i, j, float(d_scene[first]), margin))
+            on_scene = object_scene_hits(c_obj, obj, prims, ends, margin)
+            acc.obj = min(acc.obj, on_scene.d_min)
+            if on_scene.first is not None:
+                n, i, j, d_ij = on_scene.first
+                hits.append(
+                    Violation("object_collision", float(times[offset + n] - times[0]), i, j, d_ij, margin)
+                )
         cutoff = max(margin, 0.0) + 0.05
         d_arm, n_arm, k_arm, a_arm = object_arm_distance_broad(c_obj, centers, obj, sph, cutoff)
         if d_arm.numel():

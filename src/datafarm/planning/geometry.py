@@ -99,6 +99,42 @@ class Primitives:
         )
 
 
+def select_columns(prims: Primitives, cols: Tensor) -> Primitives:
+    """The primitives of columns `cols` (K,) (ascending, unbatched scene), in the same kind order."""
+    counts = torch.tensor(prims.counts)
+    start = torch.cumsum(counts, 0) - counts
+    keep = []
+    for k in range(len(Kind)):
+        lo, n = int(start[k]), int(counts[k])
+        keep.append(cols[(cols >= lo) & (cols < lo + n)] - lo)
+    ib, ic, i_s, ik, ih = keep
+    return Primitives(
+        prims.box_pose[ib], prims.box_half[ib], prims.cyl_pose[ic], prims.cyl_radius[ic],
+        prims.cyl_half_height[ic], prims.sphere_center[i_s], prims.sphere_radius[i_s], prims.capsule_a[ik],
+        prims.capsule_b[ik], prims.capsule_radius[ik], prims.plane_normal[ih], prims.plane_offset[ih],
+    )  # fmt: skip
+
+
+def bounding_spheres(prims: Primitives) -> tuple[Tensor, Tensor]:
+    """A sphere enclosing each primitive of an unbatched scene: centres (P, 3), radii (P,).
+
+    Half-spaces are unbounded: their rows are zeros and +inf (broad phases treat them exactly).
+    """
+    p = prims
+    c = torch.cat([
+        p.box_pose[:, :3, 3], p.cyl_pose[:, :3, 3], p.sphere_center, 0.5 * (p.capsule_a + p.capsule_b),
+        torch.zeros_like(p.plane_normal),
+    ])  # fmt: skip
+    r = torch.cat([
+        torch.linalg.vector_norm(p.box_half, dim=-1),
+        torch.sqrt(p.cyl_radius**2 + p.cyl_half_height**2),
+        p.sphere_radius,
+        0.5 * torch.linalg.vector_norm(p.capsule_b - p.capsule_a, dim=-1) + p.capsule_radius,
+        torch.full_like(p.plane_offset, torch.inf),
+    ])  # fmt: skip
+    return c, r
+
+
 def _first(bad: Tensor) -> int:
     """Flat index of the first True entry."""
     return int(bad.reshape(-1).nonzero()[0, 0])

@@ -86,7 +86,7 @@ from datafarm.planning.symbolic import (
     plan_skeletons,
     problem_from_scene,
 )
-from datafarm.planning.timing import TimingConfig, time_scale
+from datafarm.planning.timing import TimedTrajectory, TimingConfig, time_scale
 from datafarm.planning.trajopt import (
     ExtraCost,
     TrajOptConfig,
@@ -102,7 +102,11 @@ from datafarm.sim.execute import ArmSegment, GripperStep, Step, TimedPlan
 from datafarm.tasks.scenes import SceneSpec
 
 FAILURE_REASONS = ("no skeleton", "no placement", "no IK", "motion failure")
-STAGES = ("skeleton", "placement", "grasp_ik", "motion", "timing_check")
+STAGES = ("skeleton", "placement", "grasp_ik", "motion", "timing_check", "retime")
+
+# retimer(paths, times) -> [(t (K,), q (K, 7), record)]: one timed trajectory per stroke (a path
+# (n_i, 7) from one gripper event to the next, with its raw times (n_i,)), at the control rate.
+Retimer = Callable[[list[np.ndarray], list[np.ndarray]], list[tuple[np.ndarray, np.ndarray, dict]]]
 
 
 @dataclass(frozen=True)
@@ -114,6 +118,8 @@ class PlannerConfig:
         segment before timing. max_skeletons / max_placements / max_grasps: how many of each are
         tried before giving up (per skeleton / per pick). object_cell: cell size of the spheres that
         cover a held object's bounding box. close_settle / open_settle: gripper step durations.
+        path_weight: the weight of `plan_task`'s extra path cost in the trajectory optimiser's
+        objective (the alignment stage sets it to lambda_path).
     """
 
     min_tcp_height: float = 0.027
@@ -124,6 +130,7 @@ class PlannerConfig:
     object_cell: float = 0.02
     close_settle: float = 0.8
     open_settle: float = 0.6
+    path_weight: float = 1.0
     seed: int = 0
     grasp: GraspConfig = field(default_factory=GraspConfig)
     placement: PlacementConfig = field(default_factory=PlacementConfig)
@@ -149,15 +156,23 @@ class PlannerConfig:
             raise ConfigError("PlannerConfig: close_settle and open_settle must be >= 0 s")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SegmentRecord:
-    """One accepted arm segment: label, how it was made ("straight", "trajopt", "rrt"), its timed
-    duration (s) and feasibility report."""
+    """One accepted arm segment: label, how it was made ("straight", "via_point", "trajopt",
+    "rrt", or "aligned": trajectory optimisation with the extra path cost), its timed duration (s)
+    and feasibility report; its raw-timed trajectory t (K,), q (K, 7) (before any retiming); for
+    "aligned" segments also the straight-line alternative's raw-timed trajectory (the path the
+    planner would have taken without the extra cost, for the alignment record); and its spec
+    (scene, sphere set, held object) so that a retimed version can be checked the same way."""
 
     label: str
     method: str
     duration: float
     report: FeasibilityReport
+    t: np.ndarray | None = None
+    q: np.ndarray | None = None
+    straight: tuple[np.ndarray, np.ndarray] | None = None
+    spec: SegmentSpec | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,6 +185,7 @@ class TaskPlan:
     segments: tuple[SegmentRecord, ...]
     endpoints: tuple[tuple[str, EndpointChoice], ...]
     stage_seconds: dict[str, float]
+    strokes: tuple[StrokeRecord, ...] = ()
 
     @property
     def planning_seconds(self) -> float:
@@ -449,10 +465,35 @@ def _optimise(
     )  # fmt: skip
 
 
+def _aligned_segment(
+    spec: SegmentSpec, cfg: PlannerConfig, extra_path_cost: ExtraCost, clock: _Clock
+) -> tuple[TimedTrajectory, FeasibilityReport] | None:
+    """Trajectory optimisation with the extra path cost (the planner's seeds, no RRT fallback),
+    raw-timed and checked; None when the result is not feasible."""
+    t0 = time.perf_counter()
+    result = optimize_trajectory(
+        spec.q_start, spec.q_goal, spec.geo.prims, cfg.trajopt, attached=spec.attached,
+        extra_cost=extra_path_cost, extra_weight=cfg.path_weight,
+    )  # fmt: skip
+    clock.add("motion", t0)
+    if not result.success:
+        return None
+    t0 = time.perf_counter()
+    timed = time_scale(result.q.numpy(), cfg.timing)
+    report = _check(timed.t, timed.q, spec, cfg)
+    clock.add("timing_check", t0)
+    return (timed, report) if report.feasible else None
+
+
 def plan_segment(
     spec: SegmentSpec, cfg: PlannerConfig, extra_path_cost: ExtraCost | None, clock: _Clock
 ) -> tuple[ArmSegment, SegmentRecord]:
-    """The timed, checked segment of `spec` (see the module docstring); _MotionError otherwise."""
+    """The timed, checked segment of `spec` (see the module docstring); _MotionError otherwise.
+
+    With an extra path cost, a free segment (not a short Cartesian move) is first optimised with
+    it; if that is infeasible the segment is planned as without it (the cost stays in the
+    optimiser's objective there too).
+    """
     t0 = time.perf_counter()
     path = (
         straight_line(spec.q_start, spec.q_goal, cfg.straight_waypoints) if spec.path is None else spec.path
@@ -461,6 +502,12 @@ def plan_segment(
     report = _check(timed.t, timed.q, spec, cfg)
     clock.add("timing_check", t0)
     method = "straight"
+    straight: tuple[np.ndarray, np.ndarray] | None = None
+    if extra_path_cost is not None and spec.path is None and not spec.straight_only:
+        aligned = _aligned_segment(spec, cfg, extra_path_cost, clock)
+        if aligned is not None:
+            straight = (timed.t, timed.q)
+            (timed, report), method = aligned, "aligned"
     if not report.feasible and not spec.straight_only:
         for method, optimise in (("via_point", False), ("trajopt", True)):
             t0 = time.perf_counter()
@@ -478,7 +525,115 @@ def plan_segment(
         what = report.violation.describe() if report.violation else "infeasible"
         raise _MotionError("motion failure", f"segment {spec.label!r}: {what}")
     seg = ArmSegment(timed.t, timed.q, spec.label, spec.holding)
-    return seg, SegmentRecord(spec.label, method, float(timed.duration), report)
+    return seg, SegmentRecord(
+        spec.label, method, float(timed.duration), report, timed.t, timed.q, straight, spec
+    )
+
+
+# ---------------------------------------------------------------- retiming strokes
+
+
+@dataclass(frozen=True)
+class StrokeRecord:
+    """One stroke (gripper event to gripper event): its segment labels, whether the retimed
+    version was used (else the raw timing stays, with the reason), and the retimer's record."""
+
+    labels: tuple[str, ...]
+    retimed: bool
+    reason: str
+    record: dict
+
+
+def stroke_groups(steps: list[Step]) -> list[list[int]]:
+    """Indices of the arm segments of each stroke: runs of ArmSegments between gripper steps."""
+    groups: list[list[int]] = [[]]
+    for i, step in enumerate(steps):
+        if isinstance(step, GripperStep):
+            groups.append([])
+        else:
+            groups[-1].append(i)
+    return [g for g in groups if g]
+
+
+def _arm_steps(steps: list[Step], indices: list[int]) -> list[ArmSegment]:
+    out = [steps[i] for i in indices]
+    assert all(isinstance(s, ArmSegment) for s in out)
+    return out  # type: ignore[return-value]
+
+
+def _join(parts: list[np.ndarray], times: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """One path (n, 7) and its times (n,) from consecutive segments sharing their end samples."""
+    q = np.concatenate([parts[0]] + [p[1:] for p in parts[1:]])
+    offsets = np.cumsum([0.0] + [float(t[-1]) for t in times[:-1]])
+    t = np.concatenate([times[0]] + [tt[1:] + off for tt, off in zip(times[1:], offsets[1:], strict=True)])
+    return q, t
+
+
+def split_at(q: np.ndarray, junctions: list[np.ndarray]) -> list[int]:
+    """Sample indices (one per junction configuration (7,)) where a path q (K, 7) passes each
+    junction, searched in order along the path (nearest sample after the previous junction)."""
+    out, lo = [], 1
+    for qj in junctions:
+        d = np.linalg.norm(q[lo:-1] - qj, axis=1)
+        k = lo + int(np.argmin(d)) if len(d) else lo
+        out.append(k)
+        lo = k + 1
+    return out
+
+
+def retime_strokes(
+    steps: list[Step], records: list[SegmentRecord], retimer: Retimer, cfg: PlannerConfig, clock: _Clock
+) -> tuple[list[Step], list[SegmentRecord], list[StrokeRecord]]:
+    """Retime every stroke of a planned task and check each retimed segment like any other.
+
+    The stroke's path is its segments' raw-timed samples joined; the retimed stroke is split back
+    into its segments where it passes their junctions, and each piece is checked with its own
+    segment's spec (limits, scene, sphere set, held object). A stroke whose retimed version fails
+    a check keeps its raw timing (recorded with the violation).
+    """
+    t0 = time.perf_counter()
+    steps, records = list(steps), list(records)
+    groups = stroke_groups(steps)
+    arm = [i for i, step in enumerate(steps) if isinstance(step, ArmSegment)]
+    record_of = {i: k for k, i in enumerate(arm)}  # step index -> index into records (same order)
+    paths, times = [], []
+    for g in groups:
+        segs = _arm_steps(steps, g)
+        q, t = _join([s.q for s in segs], [s.t for s in segs])
+        paths.append(q)
+        times.append(t)
+    timed = retimer(paths, times)
+    clock.add("retime", t0)
+    out: list[StrokeRecord] = []
+    for g, (t_new, q_new, rec) in zip(groups, timed, strict=True):
+        t0 = time.perf_counter()
+        segs = _arm_steps(steps, g)
+        labels = tuple(s.label for s in segs)
+        cuts = [0, *split_at(q_new, [s.q[-1] for s in segs[:-1]]), len(q_new) - 1]
+        pieces, reason = [], ""
+        for k, seg in enumerate(segs):
+            a, b = cuts[k], cuts[k + 1]
+            rec_k = records[record_of[g[k]]]
+            if b - a < 1 or rec_k.spec is None:
+                reason = f"segment {seg.label!r}: too short after retiming"
+                break
+            t_k, q_k = t_new[a : b + 1] - t_new[a], q_new[a : b + 1]
+            report = _check(t_k, q_k, rec_k.spec, cfg)
+            if not report.feasible:
+                what = report.violation.describe() if report.violation else "infeasible"
+                reason = f"segment {seg.label!r}: {what}"
+                break
+            pieces.append((t_k, q_k, report))
+        clock.add("timing_check", t0)
+        if reason:
+            out.append(StrokeRecord(labels, False, reason, rec))
+            continue
+        for i, seg, (t_k, q_k, report) in zip(g, segs, pieces, strict=True):
+            steps[i] = ArmSegment(t_k, q_k, seg.label, seg.holding)
+            k = record_of[i]
+            records[k] = dataclasses.replace(records[k], duration=float(t_k[-1]), report=report)
+        out.append(StrokeRecord(labels, True, "", rec))
+    return steps, records, out
 
 
 # ---------------------------------------------------------------- one pick-and-place
@@ -680,12 +835,16 @@ def plan_task(
     config: PlannerConfig | None = None,
     endpoint_cost: CostFn | None = None,
     extra_path_cost: ExtraCost | None = None,
+    retimer: Retimer | None = None,
 ) -> TaskPlan | PlanFailure:
     """Plan `scene`'s task (see the module docstring): a `TaskPlan`, or a `PlanFailure` with its reason.
 
     endpoint_cost(candidates (N, 7), q_current (7,)) -> (N,): None is the raw baseline; the
-    alignment stage passes c_conf. extra_path_cost(q (B, n, 7), t (B, n)) -> (B,) is added to the
-    trajectory optimiser's objective (the alignment stage's lambda_path c_traj).
+    alignment stage passes c_conf. extra_path_cost(q (B, n, 7), t (B, n)) -> (B,), weighted by
+    `config.path_weight`, is added to the trajectory optimiser's objective (the alignment stage's
+    lambda_path c_traj), and free segments are then optimised with it even when their straight
+    line is feasible. retimer (see `Retimer`): replaces the raw timing of every stroke of the
+    solved plan (`retime_strokes`; the alignment stage's encoder retiming).
     """
     cfg = config or PlannerConfig()
     clock = _Clock()
@@ -712,7 +871,11 @@ def plan_task(
             except _MotionError as exc:
                 failure = PlanFailure(exc.reason, exc.detail, clock.seconds)
                 continue
+            steps, records, strokes = st.steps, st.records, list[StrokeRecord]()
+            if retimer is not None:
+                steps, records, strokes = retime_strokes(steps, records, retimer, cfg, clock)
             return TaskPlan(
-                TimedPlan(tuple(st.steps)), skeleton, tuple(st.records), tuple(st.endpoints), clock.seconds
-            )
+                TimedPlan(tuple(steps)), skeleton, tuple(records), tuple(st.endpoints), clock.seconds,
+                tuple(strokes),
+            )  # fmt: skip
     return PlanFailure(failure.reason, failure.detail, clock.seconds)

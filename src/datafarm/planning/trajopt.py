@@ -424,9 +424,10 @@ class TrajOptResult:
 
     q: (n, 7) float64 waypoints of the chosen seed (the lowest-cost feasible one, or the lowest-cost
     one when none is feasible); t: (n,) their fixed times; success: q passed the check; cost: its
-    C_plan; terms: its weighted cost terms; report: its feasibility report; costs (B,), feasible
-    (B,): every seed's; method: "trajopt" or "rrt" (RRT-Connect fallback, then smoothing);
-    seconds: wall time.
+    C_plan; terms: its weighted cost terms; report: its feasibility report; costs (B,): every
+    seed's; feasible (B,): True only for the chosen seed when it passed (seeds are checked in cost
+    order until one passes, see `select_best`); method: "trajopt" or "rrt" (RRT-Connect
+    fallback, then smoothing); seconds: wall time.
     """
 
     q: Tensor
@@ -442,19 +443,27 @@ class TrajOptResult:
 
 
 def select_best(q: Tensor, costs: Tensor, p: Problem, q_start: Tensor, q_goal: Tensor) -> TrajOptResult:
-    """Check every optimised seed q (B, n, 7) and keep the lowest-cost feasible one (float64 result)."""
+    """The lowest-cost feasible seed of q (B, n, 7) (float64 result).
+
+    Seeds are checked in increasing cost and the first feasible one is kept, so the rest are not
+    checked (the check dominates a segment's planning time); `feasible` is False for unchecked
+    seeds. When none is feasible, the lowest-cost seed is returned with its report.
+    """
     t = torch.arange(q.shape[1], dtype=torch.float64) * p.dt
     q64 = q.detach().cpu().double()
     q64[:, 0], q64[:, -1] = torch.as_tensor(q_start).double().cpu(), torch.as_tensor(q_goal).double().cpu()
-    reports = [
-        check_trajectory(
+    c = costs.detach().cpu().double()
+    order = [int(b) for b in torch.argsort(torch.nan_to_num(c, nan=torch.inf), stable=True)]
+    feasible = torch.zeros(q.shape[0], dtype=torch.bool)
+    reports: dict[int, FeasibilityReport] = {}
+    for b in order:
+        reports[b] = check_trajectory(
             q64[b], t, p.prims, attached=p.attached, check_derivatives=p.config.check_derivatives
         )
-        for b in range(q.shape[0])
-    ]
-    feasible = torch.tensor([r.feasible for r in reports])
-    c = costs.detach().cpu().double()
-    b = int(torch.argmin(torch.where(feasible, c, torch.inf) if bool(feasible.any()) else c))
+        if reports[b].feasible:
+            feasible[b] = True
+            break
+    b = next((k for k in order if bool(feasible[k])), order[0])
     with torch.no_grad():
         terms = {k: float(v[0]) for k, v in cost_terms(q[b : b + 1], p).items()}
     return TrajOptResult(
