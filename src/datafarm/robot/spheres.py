@@ -649,8 +649,30 @@ def self_collision_pairs(spheres: RobotSpheres) -> torch.Tensor:
     - skip pairs whose spheres stay more than NEVER_CLEARANCE (5 cm) apart over NUM_PAIR_SAMPLES
       (4,096) configurations drawn uniformly within the joint limits (fixed seed): they cannot
       come close (e.g. link0-link2, which only turn about axes through the shoulder).
-    Every sphere pair of the remaining link pairs is returned.
+    Every sphere pair of the remaining link pairs is returned. The result is cached on disk next
+    to the fitted spheres (the sampling takes seconds and every planning process needs it).
     """
+    h = hashlib.sha256()
+    for x in (spheres.link_index, spheres.centers_link, spheres.radii):
+        h.update(x.numpy().tobytes())
+    h.update(repr((NEVER_CLEARANCE, HOME_CLEARANCE, NUM_PAIR_SAMPLES, tuple(HOME))).encode())
+    path = cache_dir() / f"selfpairs-{h.hexdigest()[:24]}.npy"
+    try:
+        return torch.from_numpy(np.load(path))
+    except (OSError, ValueError):
+        pass
+    pairs = _self_collision_pairs(spheres)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npy")
+        np.save(tmp, pairs.numpy())
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only cache only costs the next process the sampling
+    return pairs
+
+
+def _self_collision_pairs(spheres: RobotSpheres) -> torch.Tensor:
     gen = torch.Generator().manual_seed(0)
     lo, hi = (torch.tensor(np.array(x)) for x in (LIMITS.q_min, LIMITS.q_max))
     q = lo + (hi - lo) * torch.rand(NUM_PAIR_SAMPLES, 7, generator=gen, dtype=torch.float64)
