@@ -1,0 +1,172 @@
+"""report.md from the report's metrics dict (as written to metrics.json: non-finite values None).
+
+Everything shown comes from the dict: the headline keys (``metrics["headline"]``), the sources,
+the generation outcomes per task, the figures (``metrics["figures"]``: file -> (title,
+caption)) and the definitions. Figures are linked by relative path, so the folder can move.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+# Headline keys shown as percentages.
+PERCENT_KEYS = frozenset(
+    {
+        "config_inside_share",
+        "embedding_inside_share",
+        "endpoint_above_p99_share",
+        "c_traj_above_p99_share",
+        "success_rate",
+        "progress",
+    }
+)
+
+
+def fmt(x: Any, pct: bool = False) -> str:
+    """A number for a table: 'n/a' for None or non-finite, '74 %' for a share, else 3 digits."""
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    if pct:
+        return f"{100 * x:.0f} %"
+    return f"{x:.3g}" if isinstance(x, float) else str(x)
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> list[str]:
+    """A Markdown table as lines."""
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    return lines + ["| " + " | ".join(r) + " |" for r in rows]
+
+
+def headline_table(metrics: dict[str, Any]) -> list[str]:
+    keys = metrics["headline"]
+    rows = [[name, *(fmt(s[k], k in PERCENT_KEYS) for k in keys)] for name, s in metrics["sources"].items()]
+    return table(["source", *(k.replace("_", " ") for k in keys)], rows)
+
+
+def samples_table(metrics: dict[str, Any]) -> list[str]:
+    """Per source: episodes read and skipped, and the samples each measurement used."""
+    header = [
+        "source",
+        "episodes",
+        "skipped",
+        "moving frames",
+        "config samples",
+        "segments",
+        "events",
+        "strokes",
+    ]
+    rows = []
+    for name, s in metrics["sources"].items():
+        d, c = s["dataset"], s["counts"]
+        skipped = ", ".join(f"{k} {v}" for k, v in d["skipped"].items()) or "0"
+        rows.append(
+            [
+                name,
+                str(d["episodes"]),
+                skipped,
+                *(str(c[k]) for k in ("moving_frames", "config_samples", "segments", "events", "strokes")),
+            ]
+        )
+    return table(header, rows)
+
+
+def _subgoals(g: dict[str, Any]) -> str:
+    rates = g.get("subgoal_rates") or {}
+    return ", ".join(f"{k} {fmt(v, True)}" for k, v in rates.items()) or "not logged"
+
+
+def tasks_table(metrics: dict[str, Any]) -> list[str]:
+    """Per task and source: attempts, success, progress, seconds per demonstration, subgoals."""
+    rows = []
+    for task, by_source in metrics["tasks"].items():
+        for name, g in by_source.items():
+            stages = " / ".join(f"{k} {v:.2f}" for k, v in g["seconds_per_demo_by_stage"].items())
+            rows.append(
+                [
+                    task,
+                    name,
+                    str(g["mode"]),
+                    str(g["attempts"]),
+                    fmt(g["success_rate"], True),
+                    fmt(g["progress"], True),
+                    fmt(g["seconds_per_demo"]),
+                    stages or "n/a",
+                    _subgoals(g),
+                ]
+            )
+    if not rows:
+        return ["No source has a meta/generate_log.jsonl."]
+    header = [
+        "task",
+        "source",
+        "mode",
+        "attempts",
+        "success",
+        "progress",
+        "s / demo",
+        "s / demo by stage",
+        "subgoals met",
+    ]
+    return table(header, rows)
+
+
+def descriptor_table(metrics: dict[str, Any]) -> list[str]:
+    names = list(metrics["sources"])
+    rows = [
+        [d, *(fmt(metrics["sources"][n]["descriptors"][d]["median"]) for n in names)]
+        for d in metrics["config"]["descriptors"]
+    ]
+    return table(["descriptor (median)", *names], rows)
+
+
+def _intro(metrics: dict[str, Any]) -> list[str]:
+    ref = metrics["sources"][metrics["reference_name"]]["dataset"]
+    prov = metrics["model"]["provenance"]
+    return [
+        "# DATAFARM alignment report",
+        "",
+        f"Built {metrics['created']} by datafarm {metrics['datafarm_version']}, seed {metrics['seed']}.",
+        f"Reference: `{ref['path']}` ({ref['summary']}).",
+        f"ReferenceModel: fitted on {prov.get('episodes')} episodes of `{prov.get('reference')}` "
+        f"({prov.get('content_hash')}); c_conf p99 {fmt(metrics['model']['percentiles']['c_conf']['p99'])}, "
+        f"c_traj p99 {fmt(metrics['model']['percentiles']['c_traj']['p99'])}, "
+        f"v_grip {fmt(metrics['model']['v_grip'])} rad/s.",
+    ]
+
+
+def render_markdown(metrics: dict[str, Any]) -> str:
+    """The whole report.md."""
+    sanity, mass = metrics["sanity"], metrics["config"]["contour_mass"]
+    lines = [*_intro(metrics), "", "## Headline", "", *headline_table(metrics), ""]
+    lines += [
+        f"Sanity: the reference's own inside shares (episode-wise two-fold cross-check) are "
+        f"{fmt(sanity['config_inside_share'], True)} (configurations) and "
+        f"{fmt(sanity['embedding_inside_share'], True)} (embeddings), for a {fmt(mass, True)} contour.",
+        "",
+        "## Samples",
+        "",
+        *samples_table(metrics),
+        "",
+        "## Generation per task",
+        "",
+        *tasks_table(metrics),
+        "",
+    ]
+    for fname, (title, caption) in metrics["figures"].items():
+        lines += [
+            f"## {title}",
+            "",
+            f"![{caption}]({fname})",
+            "",
+            f"*{caption[0].upper()}{caption[1:]}.*",
+            "",
+        ]
+        if fname == "descriptors.png":
+            lines += [*descriptor_table(metrics), ""]
+    lines += ["## Definitions", ""] + [f"- **{k}**: {v}" for k, v in metrics["definitions"].items()]
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["fmt", "render_markdown", "table"]
