@@ -17,6 +17,7 @@ from datafarm.planning.feasibility import (
     object_centers,
     robot_scene_hits,
     scene_distance_from_centers,
+    scene_hinge_broad,
     self_distance_broad,
 )
 from datafarm.planning.geometry import make_primitives, table_halfspace
@@ -203,6 +204,25 @@ def test_scene_broad_phase_matches_the_dense_check() -> None:
         assert hit.first is not None and hit.first[0] == int(bad.nonzero()[0, 0])
         n, i, j, d = hit.first
         assert d == pytest.approx(float(dense[n, i, j])) and d < margin
+
+
+def test_scene_hinge_broad_equals_the_dense_hinge_and_its_gradient() -> None:
+    gen = torch.Generator().manual_seed(6)
+    x, y, z = (float(v) for v in fk(torch.tensor(HOME_NP))[:3, 3])
+    scene = make_primitives(boxes=[box([x, y, z - 0.1], [0.04, 0.03, 0.05])], halfspaces=[table_halfspace()])
+    q = torch.tensor(HOME_NP) + 0.5 * (torch.rand(200, 7, generator=gen, dtype=torch.float64) - 0.5)
+    sph, margin = robot_spheres("open"), 0.015
+    c1 = spheres_in_base(fk_links(q), sph).requires_grad_(True)
+    dense = (
+        torch.relu((margin - scene_distance_from_centers(c1, sph, scene)) / margin).square().sum(dim=(1, 2))
+    )
+    (g_dense,) = torch.autograd.grad(dense.sum(), c1)
+    c2 = c1.detach().clone().requires_grad_(True)
+    broad = scene_hinge_broad(c2, sph, scene, margin)
+    (g_broad,) = torch.autograd.grad(broad.sum(), c2)
+    assert float(dense.detach().sum()) > 0  # some configurations are within the margin
+    torch.testing.assert_close(broad, dense)
+    torch.testing.assert_close(g_broad, g_dense)
 
 
 def test_attached_box_covers_the_box() -> None:

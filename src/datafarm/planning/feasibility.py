@@ -368,6 +368,35 @@ def robot_scene_hits(
     return hit
 
 
+def scene_hinge_broad(
+    centers: Tensor, sph: RobotSpheres, prims: Primitives, margin: float, cutoff: float = BROAD_CUTOFF
+) -> Tensor:
+    """sum over spheres and primitives of max(0, (margin - d) / margin)^2 per configuration: (N,).
+
+    Robot spheres (N, S, 3) vs the scene through the per-link broad phase of `robot_scene_hits`
+    (differentiable in `centers`). Equal to the dense sum: every skipped pair is farther than
+    margin + cutoff, where the hinge is zero.
+    """
+    b = _link_bounds(sph)
+    with torch.no_grad():
+        link_c = torch.einsum("ls,nsk->nlk", b.member.to(centers), centers)  # (N, L, 3)
+        near = bound_distances(link_c, b.radius.to(centers), prims) < margin + cutoff  # (N, L, P)
+    mount = table_mount_mask(sph, prims).to(centers.device)  # (S, P)
+    out = centers.new_zeros(centers.shape[0])
+    for link in range(len(sph.link_names)):
+        rows = near[:, link].any(dim=1).nonzero()[:, 0]
+        if not rows.numel():
+            continue
+        cols = near[rows, link].any(dim=0).nonzero()[:, 0]
+        s_idx = (sph.link_index == link).nonzero()[:, 0].to(centers.device)
+        sub = select_columns(prims, cols.cpu()).to(dtype=centers.dtype, device=centers.device)
+        d = sphere_distances(centers[rows][:, s_idx], sph.radii.to(centers)[s_idx], sub)  # (R, s, c)
+        d = torch.where(mount[s_idx][:, cols], torch.inf, d)
+        pen = torch.relu((margin - d) / margin).square().flatten(1).sum(dim=1)
+        out = out.index_add(0, rows, pen)
+    return out
+
+
 def object_scene_hits(
     c_obj: Tensor, obj: AttachedObject, prims: Primitives, ends: tuple[Tensor, Tensor], margin: float,
     cutoff: float = BROAD_CUTOFF,

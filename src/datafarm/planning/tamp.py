@@ -119,7 +119,10 @@ class PlannerConfig:
         tried before giving up (per skeleton / per pick). object_cell: cell size of the spheres that
         cover a held object's bounding box. close_settle / open_settle: gripper step durations.
         path_weight: the weight of `plan_task`'s extra path cost in the trajectory optimiser's
-        objective (the alignment stage sets it to lambda_path).
+        objective (the alignment stage sets it to lambda_path). aligned_trajopt: the optimiser's
+        settings for the first, aligned try of a free segment (the same objective and weights as
+        `trajopt`, fewer seeds and iterations: the straight line and the two via-point lifts
+        start next to a feasible path, and this runs for every free segment of a plan).
     """
 
     min_tcp_height: float = 0.027
@@ -137,6 +140,7 @@ class PlannerConfig:
     search: SearchConfig = field(default_factory=SearchConfig)
     endpoint: EndpointConfig = field(default_factory=EndpointConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
+    aligned_trajopt: TrajOptConfig = field(default_factory=lambda: TrajOptConfig(num_seeds=3, iterations=80))
     timing: TimingConfig = field(default_factory=TimingConfig)
     rrt: RRTConfig = field(default_factory=lambda: RRTConfig(time_limit=10.0))
 
@@ -472,7 +476,7 @@ def _aligned_segment(
     raw-timed and checked; None when the result is not feasible."""
     t0 = time.perf_counter()
     result = optimize_trajectory(
-        spec.q_start, spec.q_goal, spec.geo.prims, cfg.trajopt, attached=spec.attached,
+        spec.q_start, spec.q_goal, spec.geo.prims, cfg.aligned_trajopt, attached=spec.attached,
         extra_cost=extra_path_cost, extra_weight=cfg.path_weight,
     )  # fmt: skip
     clock.add("motion", t0)

@@ -61,7 +61,7 @@ from datafarm.planning.feasibility import (
     object_arm_distance_broad,
     object_centers,
     object_scene_distance,
-    scene_distance_from_centers,
+    scene_hinge_broad,
     self_distance_broad,
 )
 from datafarm.planning.geometry import Primitives
@@ -256,7 +256,7 @@ def collision_terms(q: Tensor, p: Problem) -> tuple[Tensor, Tensor, Tensor]:
     per = 1.0 / (cfg.collision_substeps + 1)
     zero = q.new_zeros(B)
     c_scene = (
-        _hinge(scene_distance_from_centers(centers, p.spheres, p.prims), cfg.margin).sum(1)
+        scene_hinge_broad(centers.reshape(B * M, -1, 3), p.spheres, p.prims, cfg.margin).reshape(B, M).sum(1)
         if p.prims.num
         else zero
     )
