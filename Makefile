@@ -10,11 +10,11 @@ setup: $(VENV)/.datafarm-installed
 $(VENV)/.datafarm-installed: pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
 
-## The main job on the built-in default data (for now: the three task scenes, three cameras each).
+## The main job on the built-in default data: reference corpus -> reference model -> raw and
+## datafarm demonstrations of the plate task -> the alignment report, all under runs/demo/
+## (a second run reuses every stage that is still up to date).
 demo: setup
-	for task in plate tray sort; do \
-		$(BIN)/datafarm scene --task $$task --seed 0 --out runs/demo/scene_$$task.png || exit 1; \
-	done
+	$(BIN)/datafarm demo --out runs/demo
 
 ## Lint, type check and the whole test suite (slow tests included); CI runs this.
 test: setup lint

@@ -119,12 +119,16 @@ def fit(
 @app.command("generate")
 def generate_cmd(
     task: str = typer.Option(..., "--task", help="Task: plate, tray or sort."),
-    mode: str = typer.Option("raw", "--mode", help="Planner mode (only raw is available so far)."),
+    mode: str = typer.Option(
+        "raw", "--mode", help="Planner mode: raw, no-joint, no-style, no-timing or datafarm."
+    ),
     n: int = typer.Option(20, "--n", min=1, help="Successful demonstrations to write."),
     seed: int = typer.Option(0, "--seed", min=0, help="First generation seed."),
     out: str = typer.Option(..., "--out", help="Dataset root (DIR/meta/info.json)."),
     fmt: str = typer.Option("v21", "--format", help="LeRobot layout: v21 (openpi) or v30."),
-    model: str | None = typer.Option(None, "--model", help="ReferenceModel bundle (alignment modes)."),
+    model: str | None = typer.Option(
+        None, "--model", help="ReferenceModel bundle (needed by the alignment modes; raw: record only)."
+    ),
     no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
     max_attempts: int | None = typer.Option(None, "--max-attempts", min=1, help="Seeds to try (4 n)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset already at --out."),
@@ -134,9 +138,10 @@ def generate_cmd(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
     from rich.table import Table
 
-    from datafarm.pipeline.generate import check_mode, generate
+    from datafarm.pipeline.alignment import check_mode
+    from datafarm.pipeline.generate import generate
 
-    check_mode(mode)  # before the progress bar opens
+    check_mode(mode, model is not None)  # before the progress bar opens
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns) as bar:
         job = bar.add_task(f"{task} ({mode}): successes", total=n)
@@ -158,6 +163,64 @@ def generate_cmd(
     for stage, secs in summary.per_demo().items():
         table.add_row(f"{stage} per demo", f"{secs:.2f} s")
     Console().print(table)
+
+
+@app.command("report", context_settings={"allow_extra_args": True})
+def report_cmd(
+    ctx: typer.Context,
+    model: str = typer.Option(..., "--model", help="ReferenceModel bundle (from `datafarm fit`)."),
+    reference: str = typer.Option(..., "--reference", help="The reference dataset the model was fit on."),
+    data: str = typer.Option(
+        ..., "--data", help="NAME=DIR of a generated dataset; more NAME=DIR may follow it."
+    ),
+    out: str = typer.Option(..., "--out", help="Report folder (report.md, figures, metrics.json)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the frame subsampling."),
+    max_frames: int = typer.Option(20_000, "--max-frames", min=100, help="Frames per source in the PCA."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a report already at --out."),
+) -> None:
+    """The alignment report: PCA of configurations and of trajectory embeddings, costs, speeds, success.
+
+    Example: datafarm report --model M --reference REF --out R --data raw=D1 datafarm=D2
+    """
+    from rich.console import Console
+
+    from datafarm.reference.bundle import ReferenceModel
+    from datafarm.report import build_report, parse_data_args
+
+    sources = parse_data_args([data, *ctx.args])
+    summary = build_report(
+        ReferenceModel.load(model), Path(reference), sources, Path(out), max_frames=max_frames, seed=seed,
+        progress=typer.echo, overwrite=overwrite,
+    )  # fmt: skip
+    Console().print(summary.table())
+    typer.echo(f"report written to {Path(out) / 'report.md'} (numbers in {Path(out) / 'metrics.json'})")
+
+
+@app.command("demo")
+def demo_cmd(
+    out: str = typer.Option("runs/demo", "--out", help="Folder for the corpus, model, datasets and report."),
+    task: str = typer.Option("plate", "--task", help="Task: plate, tray or sort."),
+    n: int = typer.Option(3, "--n", min=1, help="Successful demonstrations per mode."),
+    episodes: int = typer.Option(300, "--episodes", min=20, help="Reference corpus size."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of every stage."),
+    ablations: bool = typer.Option(False, "--ablations", help="Also generate the three ablation modes."),
+    no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
+) -> None:
+    """The main job on the built-in data: corpus -> reference model -> raw and datafarm data -> report.
+
+    Stages whose inputs did not change since the last run are reused (see `out/stamps/`).
+    """
+    from datafarm.pipeline.demo import DemoConfig, run_demo
+
+    cfg = DemoConfig(out, task, n, episodes, seed, ablations, images=not no_images)
+    result = run_demo(cfg, say=typer.echo)
+    typer.echo(f"reference corpus: {result.reference}")
+    typer.echo(f"reference model:  {result.model}")
+    for mode, path in result.datasets.items():
+        typer.echo(f"dataset ({mode}): {path}")
+    typer.echo(f"report:           {result.report / 'report.md'} (numbers in metrics.json)")
+    ran = ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items()) or "nothing (all up to date)"
+    typer.echo(f"ran: {ran}")
 
 
 def run() -> None:

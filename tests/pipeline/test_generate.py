@@ -16,9 +16,12 @@ from datafarm.planning.tamp import PlannerConfig
 from datafarm.tasks.scenes import EVAL_SEED_START
 
 
-def test_alignment_modes_are_refused_with_a_clear_message(tmp_path: Path) -> None:
-    with pytest.raises(ConfigError, match="alignment modes are not available yet"):
-        generate("plate", mode="datafarm", n=1, out=tmp_path / "d")
+def test_alignment_modes_without_a_model_are_refused_with_a_clear_message(tmp_path: Path) -> None:
+    for mode in ("no-joint", "no-style", "no-timing", "datafarm"):
+        with pytest.raises(ConfigError, match=f"--mode {mode} needs --model"):
+            generate("plate", mode=mode, n=1, out=tmp_path / "d")
+    with pytest.raises(InputError, match="--mode must be one of"):
+        generate("plate", mode="aligned", n=1, out=tmp_path / "d")
     assert not (tmp_path / "d").exists()
 
 
@@ -48,6 +51,7 @@ def test_failures_are_counted_logged_and_the_config_saved(tmp_path: Path) -> Non
     assert prov["planner"]["min_tcp_height"] == 0.2
     log = [json.loads(line) for line in (root / "meta" / "generate_log.jsonl").read_text().splitlines()]
     assert [row["outcome"] for row in log] == ["no IK", "no IK"]
+    assert (root / "meta" / "alignment.jsonl").read_text() == ""  # no episode, no record
     assert summary.stage_seconds["plan"] > 0 and summary.stage_seconds["write"] == 0
 
 
@@ -78,7 +82,7 @@ def test_generate_writes_a_readable_dataset(tmp_path: Path) -> None:
     np.testing.assert_allclose(ep.joint_position, q, atol=1e-6)
 
 
-def test_cli_generate_refuses_alignment_modes(tmp_path: Path) -> None:
+def test_cli_generate_refuses_alignment_modes_without_a_model(tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from datafarm.cli import app
@@ -88,4 +92,5 @@ def test_cli_generate_refuses_alignment_modes(tmp_path: Path) -> None:
     )
     assert result.exit_code != 0
     assert isinstance(result.exception, ConfigError)
-    assert "not available yet" in str(result.exception)
+    assert "needs --model" in str(result.exception)
+    assert not (tmp_path / "d").exists()

@@ -246,20 +246,13 @@ def _time_optimal(waypoints: np.ndarray, fs: float) -> tuple[np.ndarray, np.ndar
     reason="known gap (issue 3): the demo-schedule encoder puts constant-velocity lines inside the "
     "reference cloud and time-optimal moves only 1.3-1.8x over p99; strict, so a fix shows up as XPASS",
 )
-def test_c_traj_separates_reference_motion_from_planner_motion(tmp_path: Path) -> None:
+def test_c_traj_separates_reference_motion_from_planner_motion(demo_bundle: tuple[Path, Path]) -> None:
     """`datafarm reference synth` then `datafarm fit` (demo schedule); on held-out reference
     segments of 75 frames (a planner segment at 15 Hz), c_traj is mostly under the model's
     99th percentile, while a constant-velocity straight line (at the segment's own mean joint
     speed, along its chord) and a time-optimal limit-scaled trajectory through its waypoints
     score far above it: every one over p99, and their median over twice p99."""
-    runner = CliRunner()
-    corpus, out = tmp_path / "corpus", tmp_path / "model"
-    result = runner.invoke(
-        app, ["reference", "synth", "--episodes", "300", "--seed", "0", "--out", str(corpus)]
-    )
-    assert result.exit_code == 0, result.output
-    result = runner.invoke(app, ["fit", "--reference", str(corpus), "--out", str(out), "--schedule", "demo"])
-    assert result.exit_code == 0, result.output
+    corpus, out = demo_bundle  # built with `datafarm reference synth` + `datafarm fit` (conftest)
     model = ReferenceModel.load(out)
     p99 = model.percentiles["c_traj"]["p99"]
     _, held_q = _split_q(model, corpus)

@@ -15,9 +15,10 @@ rendering), render (the cameras), write (the dataset). The run configuration is 
 the dataset as `DIR/meta/datafarm.json` (the writer's provenance file) and the per-attempt log
 as `DIR/meta/generate_log.jsonl`.
 
-Only `mode="raw"` exists so far: the alignment modes need the `datafarm.align` operators
-(endpoint selection, path optimisation) that plug into `plan_task`'s `endpoint_cost` and
-`extra_path_cost` seams.
+Modes (`datafarm.pipeline.alignment`): `raw`, the three ablations and `datafarm`; every mode but
+`raw` needs `model` (a `ReferenceModel` bundle), which `raw` uses only to fill in the alignment
+record. Each written episode's alignment record goes to `DIR/meta/alignment.jsonl` (one JSON
+object per line, with its `episode_index` and `seed`).
 """
 
 from __future__ import annotations
@@ -29,12 +30,21 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from datafarm import __version__
 from datafarm.errors import ConfigError, InputError
 from datafarm.export.lerobot import DatasetSpec, LeRobotWriter
+from datafarm.pipeline.alignment import (
+    MODES,
+    PlannerHooks,
+    alignment_record,
+    check_mode,
+    json_safe,
+    planner_hooks,
+)
 from datafarm.planning.tamp import PlanFailure, PlannerConfig, plan_task
+from datafarm.reference.bundle import ReferenceModel
 from datafarm.sim.execute import ExecutionConfig, ExecutionResult, execute
 from datafarm.sim.recorder import IMAGE_FEATURES, RecorderConfig
 from datafarm.sim.station import Station
@@ -43,7 +53,6 @@ from datafarm.tasks.scenes import TASKS, generation_seeds, sample_scene
 
 log = logging.getLogger(__name__)
 
-MODES = ("raw", "no-joint", "no-style", "no-timing", "datafarm")
 FORMATS = {"v21": "v2.1", "v30": "v3.0"}
 STAGES = ("plan", "execute", "render", "write")
 
@@ -88,6 +97,8 @@ class AttemptRecord:
     detail: str
     seconds: dict[str, float]
     frames: int = 0
+    subgoals: dict[str, bool] = field(default_factory=dict)
+    episode_index: int | None = None
 
 
 @dataclass(frozen=True)
@@ -129,43 +140,48 @@ def attempt(
     images: bool,
     planner: PlannerConfig | None = None,
     execution: ExecutionConfig | None = None,
+    mode: str = "raw",
+    model: ReferenceModel | None = None,
+    hooks: PlannerHooks | None = None,
+    alignment_log: TextIO | None = None,
 ) -> AttemptRecord:
-    """Plan, execute, score and (on success, when `writer` is given) write one seed's demonstration."""
+    """Plan, execute, score and (on success, when `writer` is given) write one seed's demonstration.
+
+    hooks: the planner seams of `mode` (built from `model` when None); on success the episode's
+    alignment record is written to `alignment_log` when given.
+    """
+    hk = hooks or planner_hooks(mode, model, planner)
+    hk.clock.reset()
     scene = sample_scene(task, seed)
     t0 = time.perf_counter()
-    result = plan_task(scene, planner)
+    result = plan_task(scene, hk.planner, hk.endpoint_cost, hk.extra_path_cost, hk.retimer)
     plan_s = time.perf_counter() - t0
     if isinstance(result, PlanFailure):
         return AttemptRecord(seed, result.reason, result.detail, _stage_times(plan_s, None, 0.0))
     station = Station(scene.objects)
-    source = f"datafarm:{task}:raw:seed{seed:06d}"
+    source = f"datafarm:{task}:{mode}:seed{seed:06d}"
     ex = execute(station, result.plan, scene.instruction, source, execution, RecorderConfig(images=images))
     if ex.failure is not None:
         return AttemptRecord(seed, "execution failure", ex.failure.reason, _stage_times(plan_s, ex, 0.0))
     rubric = score(task, ex.recording.trace)
     if not rubric.success:
         detail = "unmet subgoals: " + ", ".join(rubric.failed())
-        return AttemptRecord(seed, "rubric failure", detail, _stage_times(plan_s, ex, 0.0))
+        times = _stage_times(plan_s, ex, 0.0)
+        return AttemptRecord(seed, "rubric failure", detail, times, subgoals=dict(rubric.subgoals))
     t1 = time.perf_counter()
-    if writer is not None:
-        writer.add_episode(ex.recording.episode, images=ex.recording.images)
+    index = writer.add_episode(ex.recording.episode, images=ex.recording.images) if writer else None
+    if alignment_log is not None:
+        rec = alignment_record(result, model, mode, hk.clock.seconds)
+        alignment_log.write(json.dumps(json_safe(rec | {"episode_index": index, "seed": seed})) + "\n")
+        alignment_log.flush()
     write_s = time.perf_counter() - t1
-    rec = ex.recording
-    return AttemptRecord(seed, "success", "", _stage_times(plan_s, ex, write_s), rec.num_frames)
+    return AttemptRecord(
+        seed, "success", "", _stage_times(plan_s, ex, write_s), ex.recording.num_frames,
+        dict(rubric.subgoals), index,
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------- the run
-
-
-def check_mode(mode: str) -> None:
-    """InputError for an unknown mode, ConfigError for the alignment modes (not available yet)."""
-    if mode not in MODES:
-        raise InputError(f"--mode must be one of {list(MODES)}, got {mode!r}")
-    if mode != "raw":
-        raise ConfigError(
-            f"--mode {mode}: the alignment modes are not available yet (datafarm.align has no "
-            "select_endpoint / optimize_path operators to plug into the planner); use --mode raw"
-        )
 
 
 def _provenance(cfg: GenerateConfig, planner: PlannerConfig) -> dict[str, Any]:
@@ -197,9 +213,11 @@ def generate(
     ConfigError on bad options (before anything is written) and DataError when `out` already
     holds a dataset and `overwrite` is False.
     """
-    check_mode(mode)
+    check_mode(mode, model is not None)
     cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model)
-    pcfg = planner or PlannerConfig()
+    reference = ReferenceModel.load(model) if model is not None else None
+    hooks = planner_hooks(mode, reference, planner)
+    pcfg = hooks.planner
     seeds = generation_seeds(cfg.attempts, seed)  # InputError if they would reach evaluation seeds
     spec = DatasetSpec(
         version=FORMATS[fmt],  # type: ignore[arg-type]
@@ -213,9 +231,9 @@ def generate(
     records: list[AttemptRecord] = []
     successes = 0
     log_path = root / "meta" / "generate_log.jsonl"
-    with log_path.open("w") as log_file:
+    with log_path.open("w") as log_file, (root / "meta" / "alignment.jsonl").open("w") as align_file:
         for s in seeds:
-            rec = attempt(task, s, writer, images, pcfg)
+            rec = attempt(task, s, writer, images, pcfg, None, mode, reference, hooks, align_file)
             records.append(rec)
             successes += rec.outcome == "success"
             log_file.write(json.dumps(asdict(rec)) + "\n")

@@ -465,7 +465,7 @@ def _optimise(
         return optimize_trajectory(spec.q_start, spec.q_goal, spec.geo.prims, zero, attached=spec.attached)
     return plan_motion(
         spec.q_start, spec.q_goal, spec.geo.prims, cfg.trajopt, attached=spec.attached,
-        extra_cost=extra_path_cost, rrt_config=cfg.rrt,
+        extra_cost=extra_path_cost, extra_weight=cfg.path_weight, rrt_config=cfg.rrt,
     )  # fmt: skip
 
 

@@ -1,0 +1,80 @@
+"""The alignment modes' plumbing: mode table, stroke splitting, boundary speeds, the JSON record."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from datafarm.errors import ConfigError, InputError
+from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode, json_safe
+from datafarm.planning.tamp import _join, split_at, stroke_groups
+from datafarm.robot import HOME
+from datafarm.sim.execute import ArmSegment, GripperStep
+
+
+def test_each_ablation_removes_exactly_one_component() -> None:
+    full = COMPONENTS["datafarm"]
+    assert full == {"endpoint", "path", "timing"} and COMPONENTS["raw"] == set()
+    removed = {m: full - COMPONENTS[m] for m in ("no-joint", "no-style", "no-timing")}
+    assert removed == {"no-joint": {"endpoint"}, "no-style": {"path"}, "no-timing": {"timing"}}
+    assert set(MODES) == set(COMPONENTS)
+
+
+def test_check_mode() -> None:
+    check_mode("raw", has_model=False)
+    check_mode("datafarm", has_model=True)
+    with pytest.raises(ConfigError, match="needs --model"):
+        check_mode("no-style", has_model=False)
+    with pytest.raises(InputError, match="--mode must be one of"):
+        check_mode("aligned", has_model=True)
+
+
+def _seg(q0: float, q1: float, n: int = 11, label: str = "s") -> ArmSegment:
+    q = np.tile(np.asarray(HOME), (n, 1))
+    q[:, 0] = np.linspace(q0, q1, n)
+    return ArmSegment(np.linspace(0.0, 1.0, n), q, label)
+
+
+def test_stroke_groups_split_at_gripper_steps() -> None:
+    steps = [
+        _seg(0, 0.1),
+        _seg(0.1, 0.2),
+        GripperStep(1.0, 0.5, "grasp"),
+        _seg(0.2, 0.1),
+        GripperStep(0.0, 0.5),
+    ]
+    assert stroke_groups(steps) == [[0, 1], [3]]
+    assert stroke_groups([GripperStep(1.0, 0.5)]) == []
+
+
+def test_join_shares_the_junction_sample_and_offsets_time() -> None:
+    a, b = _seg(0.0, 0.5), _seg(0.5, 1.5, n=21)
+    q, t = _join([a.q, b.q], [a.t, b.t])
+    assert q.shape == (31, 7) and t.shape == (31,)
+    assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(2.0)
+    np.testing.assert_allclose(q[10], a.q[-1])
+
+
+def test_split_at_finds_each_junction_in_order() -> None:
+    q = np.zeros((101, 7))
+    q[:, 0] = np.concatenate([np.linspace(0, 1, 51), np.linspace(1, 0.2, 51)[1:]])  # out and back
+    junction = np.zeros(7)
+    junction[0] = 0.6
+    # 0.6 is passed twice; the first passage after the start is taken, then the next after it
+    assert split_at(q, [junction, junction]) == [30, 75]
+
+
+def test_boundary_speeds_of_a_constant_speed_move() -> None:
+    t = np.linspace(0.0, 2.0, 201)
+    q = np.zeros((201, 7))
+    q[:, 0], q[:, 1] = 0.3 * t, 0.4 * t  # 0.5 rad/s in joint space
+    v0, v1 = boundary_speeds(t, q)
+    assert v0 == pytest.approx(0.5) and v1 == pytest.approx(0.5)
+    assert all(math.isnan(v) for v in boundary_speeds(t[:5], q[:5]))  # shorter than two frames
+
+
+def test_json_safe_replaces_non_finite_numbers() -> None:
+    out = json_safe({"a": [1.0, math.inf, np.float32(2.5)], "b": {"c": math.nan}, 3: (np.int64(4),)})
+    assert out == {"a": [1.0, None, 2.5], "b": {"c": None}, "3": [4]}
