@@ -9,7 +9,7 @@ import pytest
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode, json_safe
-from datafarm.planning.tamp import _join, split_at, stroke_groups
+from datafarm.planning.tamp import _join, blend_corners, split_at, stroke_groups
 from datafarm.robot import HOME
 from datafarm.sim.execute import ArmSegment, GripperStep
 
@@ -78,3 +78,19 @@ def test_boundary_speeds_of_a_constant_speed_move() -> None:
 def test_json_safe_replaces_non_finite_numbers() -> None:
     out = json_safe({"a": [1.0, math.inf, np.float32(2.5)], "b": {"c": math.nan}, 3: (np.int64(4),)})
     assert out == {"a": [1.0, None, 2.5], "b": {"c": None}, "3": [4]}
+
+
+def test_blend_corners_rounds_a_right_angle_and_keeps_the_ends() -> None:
+    u = np.linspace(0.0, 1.0, 51)
+    q = np.tile(np.asarray(HOME), (101, 1))
+    q[:51, 0] += 0.5 * u  # along joint 1 ...
+    q[51:, 0] += 0.5
+    q[51:, 1] += 0.5 * u[1:]  # ... then along joint 2: a 90 degree corner at sample 50
+    out = blend_corners(q, [50], radius=0.05)
+    np.testing.assert_array_equal(out[[0, -1]], q[[0, -1]])
+    np.testing.assert_array_equal(out[:44], q[:44])  # untouched outside the radius
+    step = np.diff(out, axis=0)
+    cos = (step[1:] * step[:-1]).sum(1) / np.linalg.norm(step[1:], axis=1) / np.linalg.norm(step[:-1], axis=1)
+    assert cos.min() > 0.9  # no sharp turn left (the raw path turns by 90 degrees in one sample)
+    gap = np.linalg.norm(out[50] - q[50])
+    assert 0.005 < gap < 0.05  # the curve passes inside the corner

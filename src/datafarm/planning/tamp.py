@@ -123,6 +123,8 @@ class PlannerConfig:
         settings for the first, aligned try of a free segment (the same objective and weights as
         `trajopt`, fewer seeds and iterations: the straight line and the two via-point lifts
         start next to a feasible path, and this runs for every free segment of a plan).
+        corner_radius: arc length (rad) of the rounding of a stroke's corners before retiming
+        (`blend_corners`).
     """
 
     min_tcp_height: float = 0.027
@@ -141,6 +143,7 @@ class PlannerConfig:
     endpoint: EndpointConfig = field(default_factory=EndpointConfig)
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
     aligned_trajopt: TrajOptConfig = field(default_factory=lambda: TrajOptConfig(num_seeds=3, iterations=80))
+    corner_radius: float = 0.05
     timing: TimingConfig = field(default_factory=TimingConfig)
     rrt: RRTConfig = field(default_factory=lambda: RRTConfig(time_limit=10.0))
 
@@ -573,6 +576,31 @@ def _join(parts: list[np.ndarray], times: list[np.ndarray]) -> tuple[np.ndarray,
     return q, t
 
 
+def blend_corners(q: np.ndarray, junctions: list[int], radius: float) -> np.ndarray:
+    """Round the corners of a joined path q (n, 7) at sample indices `junctions`: (n, 7).
+
+    The raw plan stops at every segment junction, where the path may turn sharply (a transit
+    meeting a vertical approach). A retimed stroke keeps moving there, so each corner is replaced
+    by the quadratic Bezier curve from the path point `radius` rad of arc length before it,
+    through the corner as control point, to the point `radius` after it (shrunk to 40 % of the
+    shorter neighbouring piece), sampled on the same indices. The curve stays within the corner's
+    triangle and is checked for collisions with the rest of the stroke.
+    """
+    out = np.array(q, dtype=np.float64, copy=True)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(out, axis=0), axis=1))])
+    bounds = [0, *junctions, len(out) - 1]
+    for i, k in enumerate(junctions):
+        r = min(radius, 0.4 * (arc[k] - arc[bounds[i]]), 0.4 * (arc[bounds[i + 2]] - arc[k]))
+        lo = int(np.searchsorted(arc, arc[k] - r, side="left"))
+        hi = int(np.searchsorted(arc, arc[k] + r, side="right")) - 1
+        if r <= 0 or lo >= k or hi <= k:
+            continue
+        u = np.linspace(0.0, 1.0, hi - lo + 1)[:, None]
+        p0, p1, p2 = out[lo].copy(), out[k].copy(), out[hi].copy()
+        out[lo : hi + 1] = (1 - u) ** 2 * p0 + 2 * u * (1 - u) * p1 + u**2 * p2
+    return out
+
+
 def split_at(q: np.ndarray, junctions: list[np.ndarray]) -> list[int]:
     """Sample indices (one per junction configuration (7,)) where a path q (K, 7) passes each
     junction, searched in order along the path (nearest sample after the previous junction)."""
@@ -590,10 +618,11 @@ def retime_strokes(
 ) -> tuple[list[Step], list[SegmentRecord], list[StrokeRecord]]:
     """Retime every stroke of a planned task and check each retimed segment like any other.
 
-    The stroke's path is its segments' raw-timed samples joined; the retimed stroke is split back
-    into its segments where it passes their junctions, and each piece is checked with its own
-    segment's spec (limits, scene, sphere set, held object). A stroke whose retimed version fails
-    a check keeps its raw timing (recorded with the violation).
+    The stroke's path is its segments' raw-timed samples joined, its corners at the junctions
+    rounded (`blend_corners`: the raw plan stops there, a retimed stroke does not); the retimed
+    stroke is split back into its segments where it passes their junctions, and each piece is
+    checked with its own segment's spec (limits, scene, sphere set, held object). A stroke whose
+    retimed version fails a check keeps its raw timing (recorded with the violation).
     """
     t0 = time.perf_counter()
     steps, records = list(steps), list(records)
@@ -604,7 +633,8 @@ def retime_strokes(
     for g in groups:
         segs = _arm_steps(steps, g)
         q, t = _join([s.q for s in segs], [s.t for s in segs])
-        paths.append(q)
+        junctions = list(np.cumsum([len(s.q) - 1 for s in segs[:-1]]))
+        paths.append(blend_corners(q, [int(j) for j in junctions], cfg.corner_radius))
         times.append(t)
     timed = retimer(paths, times)
     clock.add("retime", t0)
