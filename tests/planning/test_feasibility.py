@@ -15,6 +15,8 @@ from datafarm.planning.feasibility import (
     object_arm_distance,
     object_arm_distance_broad,
     object_centers,
+    object_scene_distance,
+    object_scene_hinge_broad,
     robot_scene_hits,
     scene_distance_from_centers,
     scene_hinge_broad,
@@ -223,6 +225,29 @@ def test_scene_hinge_broad_equals_the_dense_hinge_and_its_gradient() -> None:
     assert float(dense.detach().sum()) > 0  # some configurations are within the margin
     torch.testing.assert_close(broad, dense)
     torch.testing.assert_close(g_broad, g_dense)
+
+
+def test_object_scene_hinge_broad_equals_the_dense_hinge() -> None:
+    gen = torch.Generator().manual_seed(8)
+    T_tcp_obj = torch.eye(4, dtype=torch.float64)
+    T_tcp_obj[2, 3] = 0.06
+    x, y, z = (float(v) for v in fk(torch.tensor(HOME_NP))[:3, 3])
+    scene = make_primitives(
+        boxes=[box([x, y, z - 0.12], [0.05, 0.05, 0.02]), box([x + 0.3, y, 0.1], [0.05, 0.05, 0.1])],
+        halfspaces=[table_halfspace()],
+    )
+    obj = attached_box(T_tcp_obj, [0.04, 0.03, 0.03], support=torch.tensor([True, False, False]))
+    q = torch.tensor(HOME_NP) + 0.4 * (torch.rand(150, 7, generator=gen, dtype=torch.float64) - 0.5)
+    c = object_centers(fk_links(q), obj).requires_grad_(True)
+    ends = (c[0, 0].detach(), c[-1, 0].detach())
+    margin = 0.015
+    dense = torch.relu((margin - object_scene_distance(c, obj, scene, *ends)) / margin).square().sum((1, 2))
+    broad = object_scene_hinge_broad(c, obj, scene, ends, margin)
+    assert float(dense.detach().sum()) > 0
+    torch.testing.assert_close(broad, dense)
+    (g1,) = torch.autograd.grad(dense.sum(), c)
+    (g2,) = torch.autograd.grad(broad.sum(), c)
+    torch.testing.assert_close(g2, g1)
 
 
 def test_attached_box_covers_the_box() -> None:

@@ -397,22 +397,47 @@ def scene_hinge_broad(
     return out
 
 
+def _object_near_columns(
+    c_obj: Tensor, obj: AttachedObject, prims: Primitives, margin: float, cutoff: float
+) -> tuple[Tensor, Tensor, AttachedObject]:
+    """(rows, cols, object with its support mask cut to cols) of configurations c_obj (N, K, 3)
+    whose held-object bound comes within margin + cutoff of a primitive's bound."""
+    mean_tcp = obj.centers_tcp.mean(dim=0)
+    bound_r = float((torch.linalg.vector_norm(obj.centers_tcp - mean_tcp, dim=-1) + obj.radii).max())
+    with torch.no_grad():
+        c_bound = c_obj.mean(dim=-2, keepdim=True)  # (N, 1, 3)
+        near = bound_distances(c_bound, bound_r, prims)[:, 0] < margin + cutoff  # (N, P)
+        rows = near.any(dim=1).nonzero()[:, 0]
+        cols = near[rows].any(dim=0).nonzero()[:, 0]
+    support = obj.support[cols.cpu()] if obj.support is not None else None
+    return rows, cols, AttachedObject(obj.centers_tcp, obj.radii, support, obj.release_distance)
+
+
+def object_scene_hinge_broad(
+    c_obj: Tensor, obj: AttachedObject, prims: Primitives, ends: tuple[Tensor, Tensor], margin: float,
+    cutoff: float = BROAD_CUTOFF,
+) -> Tensor:  # fmt: skip
+    """Hinge penalty (N,) of the held object's spheres (N, K, 3) vs the scene, through the
+    object's bounding sphere (equal to the dense sum; differentiable in c_obj)."""
+    out = c_obj.new_zeros(c_obj.shape[0])
+    rows, cols, sub = _object_near_columns(c_obj, obj, prims, margin, cutoff)
+    if not rows.numel():
+        return out
+    p = select_columns(prims, cols.cpu()).to(dtype=c_obj.dtype, device=c_obj.device)
+    d = object_scene_distance(c_obj[rows], sub, p, *ends)  # (R, K, C)
+    pen = torch.relu((margin - d) / margin).square().flatten(1).sum(dim=1)
+    return out.index_add(0, rows, pen)
+
+
 def object_scene_hits(
     c_obj: Tensor, obj: AttachedObject, prims: Primitives, ends: tuple[Tensor, Tensor], margin: float,
     cutoff: float = BROAD_CUTOFF,
 ) -> _Hit:  # fmt: skip
     """Held-object spheres (N, K, 3) vs the scene through the object's bounding sphere (as above)."""
-    mean_tcp = obj.centers_tcp.mean(dim=0)
-    bound_r = float((torch.linalg.vector_norm(obj.centers_tcp - mean_tcp, dim=-1) + obj.radii).max())
-    c_bound = c_obj.mean(dim=-2, keepdim=True)  # (N, 1, 3)
-    near = bound_distances(c_bound, bound_r, prims)[:, 0] < margin + cutoff  # (N, P)
     hit = _Hit()
-    rows = near.any(dim=1).nonzero()[:, 0]
+    rows, cols, sub = _object_near_columns(c_obj, obj, prims, margin, cutoff)
     if not rows.numel():
         return hit
-    cols = near[rows].any(dim=0).nonzero()[:, 0]
-    support = obj.support[cols] if obj.support is not None else None
-    sub = AttachedObject(obj.centers_tcp, obj.radii, support, obj.release_distance)
     d = object_scene_distance(c_obj[rows], sub, select_columns(prims, cols), *ends)  # (R, K, C)
     hit.add(d, rows, torch.arange(c_obj.shape[1]), cols, margin)
     return hit

@@ -60,7 +60,7 @@ from datafarm.planning.feasibility import (
     check_trajectory,
     object_arm_distance_broad,
     object_centers,
-    object_scene_distance,
+    object_scene_hinge_broad,
     scene_hinge_broad,
     self_distance_broad,
 )
@@ -241,11 +241,6 @@ def densify(q: Tensor, substeps: int) -> Tensor:
     return torch.cat([seg.flatten(1, 2), q[:, -1:]], dim=1)
 
 
-def _hinge(d: Tensor, margin: float) -> Tensor:
-    """sum over the trailing two dims of max(0, (margin - d) / margin)^2: (B, M, ...) -> (B, M)."""
-    return torch.relu((margin - d) / margin).square().flatten(2).sum(dim=-1)
-
-
 def collision_terms(q: Tensor, p: Problem) -> tuple[Tensor, Tensor, Tensor]:
     """(C_scene, C_self, C_obj), each (B,), on q and its collision substeps."""
     cfg = p.config
@@ -273,8 +268,10 @@ def collision_terms(q: Tensor, p: Problem) -> tuple[Tensor, Tensor, Tensor]:
         pen_obj = torch.relu((cfg.margin - d_arm) / cfg.margin).square()
         c_obj = q.new_zeros(B).index_add(0, torch.div(n_arm, M, rounding_mode="floor"), pen_obj)
         if p.prims.num:
-            d = object_scene_distance(c, p.attached, p.prims, *p.ends)
-            c_obj = c_obj + _hinge(d, cfg.margin).sum(1)
+            pen = object_scene_hinge_broad(
+                c.reshape(B * M, *c.shape[2:]), p.attached, p.prims, p.ends, cfg.margin
+            )
+            c_obj = c_obj + pen.reshape(B, M).sum(1)
     return c_scene * per, c_self * per, c_obj * per
 
 
