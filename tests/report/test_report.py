@@ -457,3 +457,20 @@ def test_bad_sources_raise_one_line_errors(inputs: dict[str, Any], tmp_path: Pat
     with pytest.raises(InputError, match="reference"):
         build_report(inputs["model"], inputs["reference"], {REFERENCE: inputs["reference"]}, tmp_path / "r")
     assert not (tmp_path / "r").exists()
+
+
+def test_cli_report_takes_several_sources_after_one_data_flag(inputs: dict[str, Any], tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from datafarm.cli import app
+
+    out = tmp_path / "R"
+    data = [f"{name}={path}" for name, path in inputs["data"].items()]
+    args = ["report", "--model", str(inputs["root"] / "model"), "--reference", str(inputs["reference"]),
+            "--out", str(out), "--max-frames", "2000", "--data", *data]  # fmt: skip
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(inputs["data"]) <= set(metrics["sources"])
+    again = CliRunner().invoke(app, args)  # an existing report is not replaced without --overwrite
+    assert again.exit_code != 0 and "overwrite" in str(again.exception)
