@@ -6,28 +6,31 @@ long) from near the reset posture, first timed the raw planner's way
 sampled at 0.01 s). Their control-rate samples are the retimer's paths, their raw timing gives
 c_traj before retiming.
 
-1. Seconds per segment of `retime` on all 6 strokes at once (B = 6 x 16 candidates, one c_traj
-   call per iteration) against the same run's baseline of retiming the strokes one at a time
-   (B = 16 per call). Same settings in both (the paper's: 500 iterations; --quick: 10). Also
-   the batched wall time per iteration (selection included, amortised) and the seconds per
-   segment it implies at 500 iterations (an estimate, labelled so, for --quick runs). The
-   float32 encoder's results depend slightly on the batch size, so batched and one-at-a-time
-   durations can differ by a control step or so; the tests check equality in float64.
+1. Seconds per segment of `retime` on all 6 strokes at once (B = 6 x 16 candidates) against
+   the same run's baseline of retiming the strokes one at a time (B = 16 per call). Same
+   settings in both (the paper's: 500 iterations; --quick: 10). Also the batched wall time per
+   iteration (selection included, amortised) and the seconds per segment it implies at 500
+   iterations (an estimate, labelled so, for --quick runs), and the CPU seconds of each run
+   (all threads). The float32 encoder's results depend slightly on the batch size, so batched
+   and one-at-a-time durations can differ by a control step or so; the tests check equality
+   in float64.
 2. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
-   both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, and
-   their peak limit ratios at the control timestep.
+   both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, their
+   peak limit ratios at the control timestep, and its compute time per segment against ours.
 
 The cost: ``--model PATH`` loads a `ReferenceModel` bundle; without it a tiny model is trained
 here (the paper's encoder architecture, 20 training steps on 40 synthetic teleoperation
-episodes), so c_traj figures are only indicative. Torch uses 2 intra-op threads (the target
-is stated for 2 cores).
+episodes), so c_traj figures are only indicative. Torch uses ``--threads`` intra-op threads
+(default 2: the target is stated for 2 cores). On a machine shared with other jobs, OpenMP
+threads that wait for a busy core make multi-threaded wall times swing by several times:
+compare within one run, and prefer --threads 1 there.
 
-    .venv/bin/python bench/bench_retime.py [--quick] [--model PATH]
+    .venv/bin/python bench/bench_retime.py [--quick] [--model PATH] [--threads N]
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 import time
 from dataclasses import replace
 from typing import Any
@@ -44,6 +47,7 @@ from datafarm.robot import HOME, LIMITS
 
 FS = 15.0
 N_STROKES = 6
+THREADS = 2
 
 
 def tiny_cost() -> CostModel:
@@ -76,14 +80,14 @@ def plan_strokes(seed: int = 0) -> tuple[list[np.ndarray], list[np.ndarray]]:
 
 def timed_retime(
     strokes: list[np.ndarray], model: CostModel, cfg: RetimeConfig, times: list[np.ndarray], batched: bool
-) -> tuple[list[RetimedStroke], float]:
-    """Retimed strokes and the wall time (s): all strokes in one call, or one call per stroke."""
-    t0 = time.perf_counter()
+) -> tuple[list[RetimedStroke], float, float]:
+    """Retimed strokes, wall and CPU seconds (all threads): all strokes in one call, or one per stroke."""
+    w0, c0 = time.perf_counter(), time.process_time()
     if batched:
         out = retime(strokes, model, cfg, times=times)
     else:
         out = [retime([s], model, cfg, times=[t])[0] for s, t in zip(strokes, times, strict=True)]
-    return out, time.perf_counter() - t0
+    return out, time.perf_counter() - w0, time.process_time() - c0
 
 
 def toppra_stroke(path_q: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -121,17 +125,23 @@ def c_traj_of(model: CostModel, t: np.ndarray, q: np.ndarray) -> float:
 def compare_toppra(
     model: CostModel, paths: list[np.ndarray], ours: list[RetimedStroke], dt: float
 ) -> dict[str, float]:
-    """TOPP-RA vs ours on the same paths and limits: duration ratio, c_traj, limit ratios."""
-    dur, c_top, lim = [], [], []
+    """TOPP-RA vs ours on the same paths and limits: duration ratio, c_traj at 15 Hz (the same
+    c_traj call for both), limit ratios, TOPP-RA's compute seconds per segment."""
+    dur, c_top, c_ours, lim, seconds = [], [], [], [], []
     for p, o in zip(paths, ours, strict=True):
+        t0 = time.perf_counter()
         t, q = toppra_stroke(p, dt)
+        seconds.append(time.perf_counter() - t0)
         dur.append(t[-1] / o.duration)
         c_top.append(c_traj_of(model, t, q))
+        c_ours.append(c_traj_of(model, o.t, o.q))
         lim.append(limit_ratio(t, q))
     return {
         "toppra_over_ours_duration_median": float(np.median(dur)),
         "c_traj_toppra_median": float(np.median(c_top)),
+        "c_traj_ours_median": float(np.median(c_ours)),
         "toppra_peak_limit_ratio_max": float(np.max(lim)),
+        "toppra_s_per_segment": float(np.mean(seconds)),
     }
 
 
@@ -149,9 +159,9 @@ def summary(out: list[RetimedStroke]) -> dict[str, float]:
     }
 
 
-def run(quick: bool = False, model_path: str | None = None) -> dict[str, Any]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
+def run(quick: bool = False, model_path: str | None = None, threads: int = THREADS) -> dict[str, Any]:
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
     try:
         if model_path:
             from datafarm.reference.bundle import ReferenceModel
@@ -161,16 +171,19 @@ def run(quick: bool = False, model_path: str | None = None) -> dict[str, Any]:
             model = tiny_cost()
         cfg = RetimeConfig(iterations=10 if quick else 500)
         paths, times = plan_strokes()
-        single, t_single = timed_retime(paths, model, cfg, times, batched=False)
-        batched, t_batched = timed_retime(paths, model, cfg, times, batched=True)
+        single, t_single, cpu_single = timed_retime(paths, model, cfg, times, batched=False)
+        batched, t_batched, cpu_batched = timed_retime(paths, model, cfg, times, batched=True)
         # Per Adam iteration: the batched run minus the same run with 0 iterations (its fixed costs).
-        _, t_fixed = timed_retime(paths, model, replace(cfg, iterations=0), times, batched=True)
+        _, t_fixed, _ = timed_retime(paths, model, replace(cfg, iterations=0), times, batched=True)
         per_iter = max(t_batched - t_fixed, 0.0) / cfg.iterations
         figures: dict[str, Any] = {
+            "threads": float(threads),
             "iterations": float(cfg.iterations),
             "s_per_segment_batched": t_batched / N_STROKES,
             "s_per_segment_one_at_a_time": t_single / N_STROKES,
             "one_at_a_time_over_batched": t_single / t_batched,
+            "cpu_s_per_segment_batched": cpu_batched / N_STROKES,
+            "cpu_s_per_segment_one_at_a_time": cpu_single / N_STROKES,
             "ms_per_iteration_batched": 1e3 * per_iter,
             "s_fixed_per_plan_batched": t_fixed,
             "s_per_segment_batched_at_500_iterations_est": (t_fixed + per_iter * 500) / N_STROKES,
@@ -180,13 +193,22 @@ def run(quick: bool = False, model_path: str | None = None) -> dict[str, Any]:
             **summary(batched),
         }
         figures.update(compare_toppra(model, paths, batched, cfg.control_dt))
+        figures["ours_over_toppra_compute_time"] = (
+            figures["s_per_segment_batched"] / figures["toppra_s_per_segment"]
+        )
     finally:
-        torch.set_num_threads(threads)
+        torch.set_num_threads(previous)
     for name, value in figures.items():
-        print(f"{name:>36}: {value:,.4f}")
+        print(f"{name:>44}: {value:,.4f}")
     return figures
 
 
 if __name__ == "__main__":
-    path_arg = sys.argv[sys.argv.index("--model") + 1] if "--model" in sys.argv else None
-    run(quick="--quick" in sys.argv, model_path=path_arg)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="10 Adam iterations instead of the paper's 500")
+    parser.add_argument(
+        "--model", default=None, help="a ReferenceModel bundle folder (default: a tiny model)"
+    )
+    parser.add_argument("--threads", type=int, default=THREADS, help="torch intra-op threads")
+    args = parser.parse_args()
+    run(quick=args.quick, model_path=args.model, threads=args.threads)

@@ -200,7 +200,7 @@ def report_cmd(
 def demo_cmd(
     out: str = typer.Option("runs/demo", "--out", help="Folder for the corpus, model, datasets and report."),
     task: str = typer.Option("plate", "--task", help="Task: plate, tray or sort."),
-    n: int = typer.Option(3, "--n", min=1, help="Successful demonstrations per mode."),
+    n: int = typer.Option(2, "--n", min=1, help="Successful demonstrations per mode."),
     episodes: int = typer.Option(300, "--episodes", min=20, help="Reference corpus size."),
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of every stage."),
     ablations: bool = typer.Option(False, "--ablations", help="Also generate the three ablation modes."),

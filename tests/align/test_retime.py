@@ -3,6 +3,7 @@ selection under the limits, the boundary-speed penalty and batching."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -16,7 +17,12 @@ from datafarm.align.retime import (
     DEFAULT_V_GRIP,
     RetimeConfig,
     arc_length_path,
+    c_traj_of_frames,
+    frame_counts,
+    frame_groups,
     frame_times,
+    group_rows,
+    group_width,
     initial_durations,
     optimise_timing,
     pchip_eval,
@@ -30,6 +36,7 @@ from datafarm.align.retime import (
     timing_knots,
 )
 from datafarm.errors import ConfigError, InputError
+from datafarm.reference.encoder import TrajectoryEncoder
 from datafarm.reference.latent import TrajectoryCost
 from datafarm.robot import HOME, LIMITS
 from tests.reference.test_latent import _random_cost, trained  # noqa: F401  (module fixture)
@@ -189,6 +196,94 @@ def test_boundary_speeds_are_mean_speeds_over_the_first_and_last_frame() -> None
     torch.testing.assert_close(terms.total, terms.c_traj + 50.0 * boundary)
     times = frame_times(tau)[0]
     assert times[-1] == 2.37 and times[-2] == pytest.approx(35 / FS) and len(times) == 37
+
+
+def test_group_widths_and_rows_are_coarse_and_cover() -> None:
+    n = np.arange(1, 2000)
+    w = np.array([group_width(int(x)) for x in n])
+    assert np.all(w >= n) and np.all(w % 8 == 0) and np.all(np.diff(w) >= 0)
+    assert np.all(w < np.maximum(n + 8, 1.25 * n + 1))  # at most 8 frames or 25 % of padding
+    assert len(set(w[n <= 450].tolist())) <= 24  # few distinct widths up to 30 s at 15 Hz
+    np.testing.assert_array_equal(group_rows(np.array([1, 2, 3, 4, 95])), [1, 2, 4, 4, 96])
+
+
+def test_frame_groups_are_the_cheapest_runs_of_sorted_rows() -> None:
+    rng = np.random.default_rng(10)
+    for B, overhead in ((96, 768), (9, 0), (9, 300), (9, 10**9), (1, 768)):
+        n = rng.integers(20, 460, B)
+        groups = frame_groups(n, overhead)
+        rows = np.concatenate([g.rows for g in groups])
+        assert sorted(rows.tolist()) == list(range(B))  # every row exactly once
+        assert all(n[a.rows].max() <= n[b.rows].min() for a, b in itertools.pairwise(groups))  # sorted runs
+        for g in groups:
+            assert g.width == group_width(int(n[g.rows].max()))
+            assert g.padded_rows == int(group_rows(np.array(len(g.rows))))
+        if B <= 9:  # against every split of the sorted rows into runs
+            m = np.sort(n)
+            cheapest = min(
+                sum(overhead + int(group_rows(np.array(j - i))) * group_width(int(m[j - 1])) for i, j in zip(
+                    (0, *cuts), (*cuts, B), strict=True))
+                for k in range(B) for cuts in itertools.combinations(range(1, B), k)
+            )  # fmt: skip
+            assert sum(overhead + g.padded_rows * g.width for g in groups) == cheapest
+    n = rng.integers(20, 460, 40)
+    assert len(frame_groups(n, 10**9)) == 1 and len(frame_groups(n, 0)) > 4
+
+
+class _TimedOnly:
+    """A cost model with only the timed entry c_traj(q, t) (no 15 Hz entry)."""
+
+    def __init__(self, cost: TrajectoryCost) -> None:
+        self.cost = cost
+
+    def c_traj(self, q: Tensor, t: Tensor) -> Tensor:
+        return self.cost.c_traj(q, t)
+
+
+def test_grouped_frame_cost_equals_c_traj_of_the_timed_rows() -> None:
+    """Scoring the 15 Hz frames in length groups is c_traj(q, t) of the padded batch, values and
+    gradients, through the 15 Hz entry and through the timed entry alone."""
+    cost = _random_cost(5, torch.float64)
+    rng = np.random.default_rng(11)
+    tau = torch.tensor(np.concatenate([rng.uniform(0.6, 9.0, 13), [2.0, 4.0 + 1e-12]]))  # some on the grid
+    t = frame_times(tau)  # (15, N)
+    q = torch.tensor(HOME + np.cumsum(rng.normal(0.0, 0.02, (15, t.shape[1], 7)), axis=1), requires_grad=True)
+    assert any(g.padded_rows > len(g.rows) for g in frame_groups(frame_counts(tau).numpy()))
+    ref = cost.c_traj(q, t)
+    (g_ref,) = torch.autograd.grad(ref.sum(), q)
+    for model in (cost, _TimedOnly(cost)):
+        c = c_traj_of_frames(model, q, t, frame_counts(tau))
+        (g,) = torch.autograd.grad(c.sum(), q)
+        torch.testing.assert_close(c, ref, rtol=1e-12, atol=0)
+        torch.testing.assert_close(g, g_ref, rtol=1e-10, atol=1e-12)
+
+
+def test_encoder_eval_path_equals_layer_by_layer() -> None:
+    """The encoder's eval mode (BatchNorm folded into the convolutions, channels-last, one-pass
+    pooling: what every retiming iteration runs) is the layer-by-layer definition, with padding."""
+    torch.manual_seed(12)
+    gen = torch.Generator().manual_seed(12)
+    enc = TrajectoryEncoder().double().train()
+    with torch.no_grad():
+        for _ in range(3):
+            enc(1.3 * torch.randn(5, 28, 40, generator=gen, dtype=torch.float64) + 0.2)
+    enc.eval()
+    x = torch.randn(4, 28, 33, generator=gen, dtype=torch.float64, requires_grad=True)
+    mask = torch.arange(33)[None, :] < torch.tensor([33, 30, 1, 17])[:, None]
+    xm = x * mask[:, None, :]
+    layered = torch.cat([enc._filterbank(xm, mask), enc._temporal(xm, mask)], dim=1)  # (4, 672)
+    fast = enc(x, mask).pooled
+    torch.testing.assert_close(fast, layered, rtol=1e-12, atol=1e-12)
+    w = torch.randn(layered.shape, generator=gen, dtype=torch.float64)
+    (g_layered,) = torch.autograd.grad((layered * w).sum(), x)
+    (g_fast,) = torch.autograd.grad((fast * w).sum(), x)
+    torch.testing.assert_close(g_fast, g_layered, rtol=1e-10, atol=1e-12)
+    enc.requires_grad_(False)  # frozen: the folded weights are kept, and renewed when a buffer changes
+    torch.testing.assert_close(enc(x, mask).pooled, layered, rtol=1e-12, atol=1e-12)
+    with torch.no_grad():
+        enc.fb_norms[1].running_var.mul_(3.0)
+        layered = torch.cat([enc._filterbank(xm, mask), enc._temporal(xm, mask)], dim=1)
+    torch.testing.assert_close(enc(x, mask).pooled, layered, rtol=1e-12, atol=1e-12)
 
 
 def test_initial_durations_are_log_spaced_around_the_nominal() -> None:

@@ -37,8 +37,12 @@ reference).
 [T0 / spread, T0 spread] around the nominal duration T0 = L / `nominal_speed`, theta = 0
 (constant path speed). The learning rate for tau applies to log tau (so a step changes tau by
 about 3.75 % at most, and tau stays positive); log tau is also clipped to
-[min_duration, max_duration]. All strokes and all candidates form one batch (B = strokes x 16)
-and one c_traj call per iteration.
+[min_duration, max_duration]. All strokes and all candidates form one batch (B = strokes x 16).
+Each iteration scores the batch's 15 Hz frames directly (``c_traj_resampled`` when the model
+has it: the frames are already on the encoder's grid) in a few groups of rows of similar
+duration (`frame_groups`), so that a short candidate is not padded to the longest one; group
+widths and row counts are rounded (`group_width`, `group_rows`), so that shapes repeat between
+iterations and the convolution kernels prepared for them are reused.
 
 **Candidate selection**: each candidate's duration is rounded up to whole control steps (a
 uniform slow-down, which only lowers speeds and accelerations), it is sampled at `control_dt`
@@ -70,6 +74,10 @@ F_HZ = 15.0
 DEFAULT_V_GRIP = 0.07  # rad/s, the paper's mean joint speed next to gripper events in DROID
 TIME_TOL = 1e-9  # s; a duration within this of k / F or k dt counts as exactly on the grid
 MIN_STEP = 1e-9  # rad; consecutive waypoints closer than this are duplicates
+# A c_traj call costs about as much as this many extra padded frame slots (encoder forward and
+# backward on the CPU): the trade-off `frame_groups` makes between padding and more calls.
+GROUP_OVERHEAD_FRAMES = 768
+GROUP_WIDTH_QUANTUM = 8  # frames; the finest step of group widths
 
 
 @runtime_checkable
@@ -245,8 +253,11 @@ class ArcLengthPath:
         idx = torch.minimum(idx.clamp_min(0), (self.n - 2)[:, None])  # (B, N) segment of each s
         s0, s1 = torch.gather(self.s, 1, idx), torch.gather(self.s, 1, idx + 1)
         w = ((s - s0) / (s1 - s0)).clamp(0.0, 1.0)  # (B, N)
-        q0 = torch.gather(self.q, 1, idx[..., None].expand(B, N, 7))  # (B, N, 7)
-        q1 = torch.gather(self.q, 1, (idx + 1)[..., None].expand(B, N, 7))
+        # Whole waypoint rows of the flattened (B n, 7) table: faster than a gather per joint.
+        flat = (idx + self.q.shape[1] * torch.arange(B, device=idx.device)[:, None]).reshape(-1)  # (B N,)
+        q_flat = self.q.reshape(-1, 7)
+        q0 = q_flat.index_select(0, flat).view(B, N, 7)
+        q1 = q_flat.index_select(0, flat + 1).view(B, N, 7)
         return q0 + w[..., None] * (q1 - q0)
 
 
@@ -316,15 +327,99 @@ class ObjectiveTerms(NamedTuple):
     v_end: Tensor
 
 
+def frame_counts(tau: Tensor, fs: float = F_HZ) -> Tensor:
+    """Number of 15 Hz frames k / fs in [0, tau] of each row: floor(fs tau) + 1, tau (B,) -> (B,) int64."""
+    return torch.floor(tau.detach() * fs + TIME_TOL).to(torch.int64) + 1
+
+
 def frame_times(tau: Tensor, fs: float = F_HZ) -> Tensor:
     """The 15 Hz sample times of each row: k / fs for k = 0 .. floor(fs tau), then tau.
 
     tau: (B,) (detached). Rows are padded by repeating tau. Returns (B, N).
     """
     tau = tau.detach()
-    n = torch.floor(tau * fs + TIME_TOL).to(torch.int64) + 1  # (B,) frames in [0, tau]
+    n = frame_counts(tau, fs)  # (B,) frames in [0, tau]
     k = torch.arange(int(n.max()) + 1, dtype=tau.dtype, device=tau.device)
     return torch.minimum(k[None, :] / fs, tau[:, None])  # (B, N)
+
+
+def group_width(n: int) -> int:
+    """The padded width (frames) of a group whose longest row has n frames: n rounded up to a
+    multiple of max(8, 2^(floor(log2 n) - 2)) (8 up to 64 frames, then steps of 12.5-25 %)."""
+    step = max(GROUP_WIDTH_QUANTUM, 2 ** (max(int(n), 1).bit_length() - 3))
+    return -(-int(n) // step) * step
+
+
+def group_rows(rows: np.ndarray) -> np.ndarray:
+    """Rows a group is padded to (with copies of its last row): 1, or rows rounded up to even."""
+    return np.where(rows == 1, 1, rows + rows % 2)
+
+
+class FrameGroup(NamedTuple):
+    """Rows scored in one c_traj call: their indices (R,), the padded width (frames) and the
+    padded number of rows (`group_rows`)."""
+
+    rows: np.ndarray
+    width: int
+    padded_rows: int
+
+
+def frame_groups(n: np.ndarray, overhead: int = GROUP_OVERHEAD_FRAMES) -> list[FrameGroup]:
+    """Rows grouped by frame count for separate c_traj calls, covering 0 .. B - 1 once each.
+
+    n: (B,) frames per row. Groups are runs of the rows sorted by n, padded to `group_width`
+    of their longest row and to `group_rows` rows; the runs minimise the sum over groups of
+    (overhead + padded rows * width) frame slots (dynamic programming), i.e. padding against
+    the fixed cost of a call. The coarse widths and even row counts make group shapes repeat
+    from one Adam iteration to the next, so the convolution kernels prepared for a shape are
+    reused (preparing one costs about as much as 5,000 frame slots).
+    """
+    order = np.argsort(n, kind="stable")
+    width = np.array([group_width(x) for x in n[order]])  # (B,) width if the group ended here
+    B = len(order)
+    best = np.zeros(B + 1)  # best[j]: cheapest cover of the first j sorted rows
+    start = np.zeros(B + 1, dtype=np.int64)
+    first = np.arange(B)
+    for j in range(1, B + 1):  # the last group is sorted rows i .. j - 1
+        total = best[:j] + overhead + group_rows(j - first[:j]) * width[j - 1]
+        start[j] = int(np.argmin(total))
+        best[j] = total[start[j]]
+    groups, j = [], B
+    while j > 0:
+        i = int(start[j])
+        groups.append(FrameGroup(order[i:j], int(width[j - 1]), int(group_rows(np.array(j - i)))))
+        j = i
+    return groups[::-1]
+
+
+def c_traj_of_frames(model: CostModel, q: Tensor, t: Tensor, n: Tensor) -> Tensor:
+    """c_traj (B,) of rows sampled at their 15 Hz frames, in groups of similar length.
+
+    q: (B, N, 7) at t: (B, N) = `frame_times` (frames k / fs, then the end tau, padded with tau);
+    n: (B,) frames per row (`frame_counts`). A model with ``c_traj_resampled`` (on the 15 Hz
+    grid) gets the n frames and their mask: the same value as ``c_traj(q, t)``, whose
+    resampling would return those frames (up to rounding), without it. Rows are scored in the
+    groups of `frame_groups`, each cut to its own width, so short candidates carry little
+    padding of long ones; the copies that pad a group's rows are scored and dropped.
+    """
+    on_grid = getattr(model, "c_traj_resampled", None)
+    groups = frame_groups(n.cpu().numpy())
+    extra = max(g.width for g in groups) + 1 - q.shape[1]
+    if extra > 0:  # padded widths may pass the last column: repeat it (masked padding, or at tau)
+        q = torch.cat([q, q[:, -1:].expand(-1, extra, -1)], dim=1)
+        t = torch.cat([t, t[:, -1:].expand(-1, extra)], dim=1)
+    parts = []
+    for g in groups:
+        rows = np.concatenate([g.rows, np.repeat(g.rows[-1:], g.padded_rows - len(g.rows))])
+        index = torch.as_tensor(rows, device=q.device)
+        if on_grid is not None:
+            mask = torch.arange(g.width, device=q.device)[None, :] < n[index][:, None]  # (R, width)
+            c = on_grid(q[index, : g.width], mask)
+        else:
+            c = model.c_traj(q[index, : g.width + 1], t[index, : g.width + 1])
+        parts.append(c[: len(g.rows)])
+    order = torch.as_tensor(np.concatenate([g.rows for g in groups]), device=q.device)
+    return torch.cat(parts)[torch.argsort(order)]
 
 
 def retiming_objective(
@@ -347,7 +442,7 @@ def retiming_objective(
     t_end = (tau - 1.0 / fs)[:, None]  # (B, 1)
     s = time_scaling(theta, tau, torch.cat([t.to(tau.dtype), t_end], dim=1))  # (B, N + 1)
     q = path(s[:, :-1])  # (B, N, 7)
-    c = model.c_traj(q, t)  # (B,)
+    c = c_traj_of_frames(model, q, t, frame_counts(tau, fs))  # (B,)
     v_start = path.length * fs * s[:, 1]
     v_end = path.length * fs * (1.0 - s[:, -1])
     boundary = (v_start - v_grip) ** 2 + (v_end - v_grip) ** 2

@@ -45,7 +45,7 @@ class DemoConfig:
 
     out: str = "runs/demo"
     task: str = "plate"
-    n: int = 3
+    n: int = 2
     episodes: int = 300
     seed: int = 0
     ablations: bool = False

@@ -28,6 +28,19 @@ Masking, and why padding cannot change an embedding (in eval mode):
   valid (row, time) positions only), so padded frames contaminate neither the batch
   normalisation nor the running statistics; in eval mode it is the usual per-channel affine map;
 - pooling (mean, std, max) runs over valid positions only.
+
+Eval mode computes the same function faster (`TrajectoryEncoder._pooled_eval`; the frozen
+encoder runs forward and backward in every iteration of the alignment operators): each
+BatchNorm is folded into the convolution before it (both are affine per channel; the folded
+weights are kept while the encoder is frozen), activations stay time-major (B, n, C) so that
+every convolution runs as a channels-last ``conv2d`` (oneDNN's fast path, about twice as fast
+as ``conv1d`` on (B, C, n) for these shapes), and the filterbank's |.|-mean-std pooling has a
+hand-written backward (`MaskedAbsMeanStd`). It equals the layer-by-layer path up to float
+rounding (1e-16 in float64; in float32 about 1e-5 relative on c_traj, the size of the
+differences the layer-by-layer path already has between batch sizes or paddings); training
+mode keeps the layer-by-layer path. (Folding also keeps BatchNorm off channels-last tensors:
+with torch 2.13 on CPU, eval-mode ``batch_norm`` on (B, C, 1, n) channels-last activations,
+followed by a permute to time-major, gave right values but wrong input gradients.)
 """
 
 from __future__ import annotations
@@ -38,6 +51,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torch.autograd.function import once_differentiable
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.trajectory.features import joint_features
@@ -155,6 +169,42 @@ def masked_mean_std(x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
     return mean, torch.sqrt(var + STD_EPS)
 
 
+def masked_mean_std_time_major(x: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """`masked_mean_std` of time-major x (B, n, C) with valid (B, n, 1) in x's dtype (1 = valid)."""
+    count = valid.sum(dim=1)  # (B, 1)
+    mean = (x * valid).sum(dim=1) / count  # (B, C)
+    var = (((x - mean[:, None, :]) * valid) ** 2).sum(dim=1) / count
+    return mean, torch.sqrt(var + STD_EPS)
+
+
+class MaskedAbsMeanStd(torch.autograd.Function):
+    """`masked_mean_std_time_major` of |y| with a hand-written backward (fewer passes over y).
+
+    forward(y (B, n, C), valid (B, n, 1) in y's dtype) -> mean, std (B, C). The gradient is
+    d mean / d|y| = valid / count and d std / d|y| = valid (|y| - mean) / (count std), times
+    sign(y); valid gets no gradient.
+    """
+
+    @staticmethod
+    def forward(ctx: Any, y: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+        a = y.abs()
+        count = valid.sum(dim=1)  # (B, 1)
+        mean = torch.bmm(valid.transpose(1, 2), a)[:, 0] / count  # (B, C)
+        d = (a - mean[:, None, :]).mul_(valid)  # (B, n, C), 0 at padded frames
+        std = torch.sqrt(d.square().sum(dim=1) / count + STD_EPS)
+        ctx.save_for_backward(y, valid, d, count, std)
+        return mean, std
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, g_mean: Tensor | None, g_std: Tensor | None) -> tuple[Tensor, None]:
+        y, valid, d, count, std = ctx.saved_tensors
+        g = torch.zeros_like(d) if g_std is None else d * (g_std / (count * std))[:, None, :]
+        if g_mean is not None:
+            g.addcmul_(valid, (g_mean / count)[:, None, :])
+        return g.mul_(torch.sign(y)), None
+
+
 def masked_max(x: Tensor, mask: Tensor) -> Tensor:
     """Max over time of x (B, C, n) at valid positions of mask (B, n) -> (B, C)."""
     return x.masked_fill(~mask[:, None, :], float("-inf")).amax(dim=2)
@@ -190,6 +240,37 @@ class MaskedBatchNorm1d(nn.BatchNorm1d):
         if self.affine:
             y = y * self.weight[None, :, None] + self.bias[None, :, None]
         return y
+
+
+def folded_batchnorm(conv: nn.Module, norm: nn.Module) -> tuple[Tensor, Tensor]:
+    """Weight (O, C, 1, k) (channels-last, for `conv_time_major`) and bias (O,) of a Conv1d
+    followed by an eval-mode BatchNorm1d."""
+    assert isinstance(conv, nn.Conv1d) and isinstance(norm, nn.BatchNorm1d) and conv.bias is not None
+    assert norm.running_mean is not None and norm.running_var is not None
+    scale = torch.rsqrt(norm.running_var + norm.eps)  # (O,)
+    shift = -norm.running_mean * scale
+    if norm.affine:
+        scale, shift = scale * norm.weight, shift * norm.weight + norm.bias
+    weight = (conv.weight * scale[:, None, None]).unsqueeze(2).contiguous(memory_format=torch.channels_last)
+    return weight, conv.bias * scale + shift
+
+
+def conv_time_major(conv: nn.Module, weight: Tensor, bias: Tensor, x: Tensor) -> Tensor:
+    """A Conv1d's geometry with weight (O, C, 1, k) and bias (O,) on time-major x (B, n, C) -> (B, n', O).
+
+    Runs as a channels-last conv2d on the (B, C, 1, n) view of x (no copy).
+    """
+    assert isinstance(conv, nn.Conv1d) and conv.padding_mode == "zeros" and conv.groups == 1
+    pad: str | tuple[int, int] = "same" if conv.padding == "same" else (0, int(conv.padding[0]))
+    y = nn.functional.conv2d(
+        x.transpose(1, 2).unsqueeze(2),  # (B, C, 1, n), channels-last strides
+        weight,
+        bias,
+        stride=(1, conv.stride[0]),
+        padding=pad,
+        dilation=(1, conv.dilation[0]),
+    )  # (B, O, 1, n')
+    return y.permute(0, 2, 3, 1).reshape(y.shape[0], y.shape[3], y.shape[1])
 
 
 # ---------------------------------------------------------------- the encoder
@@ -259,6 +340,47 @@ class TrajectoryEncoder(nn.Module):
         mean, std = masked_mean_std(h, m)
         return torch.cat([mean, std, masked_max(h, m)], dim=1)
 
+    def _folded_convs(self) -> list[tuple[Tensor, Tensor]]:
+        """`folded_batchnorm` of the filterbank then the temporal convolutions. Kept between calls
+        while no parameter requires a gradient (a frozen encoder), until a parameter or buffer
+        is changed or replaced."""
+        pairs = [
+            *zip(self.fb_convs, self.fb_norms, strict=True),
+            *zip(self.tp_convs, self.tp_norms, strict=True),
+        ]
+        if any(p.requires_grad for p in self.parameters()):
+            return [folded_batchnorm(conv, norm) for conv, norm in pairs]
+        key = tuple(
+            (t.data_ptr(), t._version, t.dtype, t.device) for t in (*self.parameters(), *self.buffers())
+        )
+        cache = self.__dict__.get("_folded_cache")
+        if cache is None or cache[0] != key:
+            with torch.no_grad():
+                cache = (key, [folded_batchnorm(conv, norm) for conv, norm in pairs])
+            self.__dict__["_folded_cache"] = cache
+        return cache[1]
+
+    def _pooled_eval(self, x: Tensor, mask: Tensor) -> Tensor:
+        """Eval mode: the 672 pooled features of x (B, C, n), mask (B, n), computed time-major with
+        BatchNorm folded into the convolutions (see the module docstring) -> (B, 672)."""
+        valid = mask[:, :, None].to(x.dtype)  # (B, n, 1)
+        x_t = x.transpose(1, 2) * valid  # (B, n, C); padded frames read as the zero 'same' padding
+        folded = self._folded_convs()
+        k = len(self.fb_convs)
+        feats = []
+        for conv, (w, b) in zip(self.fb_convs, folded[:k], strict=True):
+            feats += MaskedAbsMeanStd.apply(conv_time_major(conv, w, b, x_t), valid)  # (B, 32) each
+        filterbank = torch.cat(feats, dim=1)  # (B, 384)
+        h, m = x_t, mask
+        for conv, (w, b) in zip(self.tp_convs, folded[k:], strict=True):
+            m = m[:, ::2]  # valid prefix ceil(len / 2)
+            h = conv_time_major(conv, w, b, h)  # (B, ceil(n / 2), C')
+            assert h.shape[1] == m.shape[1], (h.shape, m.shape)
+            h = nn.functional.gelu(h) * m[:, :, None].to(h.dtype)  # zero padding for the next conv
+        mean, std = masked_mean_std_time_major(h, m[:, :, None].to(h.dtype))
+        top = h.masked_fill(~m[:, :, None], float("-inf")).amax(dim=1)
+        return torch.cat([filterbank, mean, std, top], dim=1)
+
     def forward(self, x: Tensor, mask: Tensor | None = None) -> EncoderOutput:
         """x: (B, 28, n) standardised trajectory; mask: (B, n) bool prefix mask (None = all valid)."""
         if x.ndim != 3 or x.shape[1] != self.arch.in_channels:
@@ -267,8 +389,11 @@ class TrajectoryEncoder(nn.Module):
         if mask is None:
             mask = torch.ones(B, n, dtype=torch.bool, device=x.device)
         check_prefix_mask(mask, n)
-        x = x * mask[:, None, :].to(x.dtype)  # padded frames read as the zero 'same' padding
-        pooled = torch.cat([self._filterbank(x, mask), self._temporal(x, mask)], dim=1)  # (B, 672)
+        if self.training:
+            x = x * mask[:, None, :].to(x.dtype)  # padded frames read as the zero 'same' padding
+            pooled = torch.cat([self._filterbank(x, mask), self._temporal(x, mask)], dim=1)  # (B, 672)
+        else:
+            pooled = self._pooled_eval(x, mask)
         out = self.head(self.mlp(pooled))  # (B, 2d)
         mu, logvar = out.chunk(2, dim=1)
         return EncoderOutput(mu=mu, logvar=logvar, pooled=pooled)
