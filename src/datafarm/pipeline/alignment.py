@@ -187,8 +187,8 @@ def endpoint_entry(label: str, choice: EndpointChoice, model: ReferenceModel | N
 def c_traj_of(model: ReferenceModel, t: np.ndarray, q: np.ndarray) -> float:
     """c_traj of one timed trajectory t (T,), q (T, 7) (float64)."""
     with torch.no_grad():
-        qt = torch.as_tensor(np.asarray(q, np.float64))[None]
-        tt = torch.as_tensor(np.asarray(t, np.float64))[None]
+        qt = torch.tensor(np.asarray(q, np.float64))[None]
+        tt = torch.tensor(np.asarray(t, np.float64))[None]
         return float(model.c_traj(qt, tt)[0])
 
 
