@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from datafarm.errors import ConfigError, InputError
-from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode, json_safe
+from datafarm.jsonutil import json_safe
+from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode
 from datafarm.planning.tamp import _join, blend_corners, split_at, stroke_groups
 from datafarm.robot import HOME
 from datafarm.sim.execute import ArmSegment, GripperStep

@@ -261,16 +261,3 @@ def alignment_record(
         strokes.append(entry)
     record["strokes"] = strokes
     return record
-
-
-def json_safe(value: Any) -> Any:
-    """NaN and infinities -> None, numpy scalars -> Python, recursively (JSON has no NaN)."""
-    if isinstance(value, dict):
-        return {str(k): json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value

@@ -35,12 +35,12 @@ from typing import Any, TextIO
 from datafarm import __version__
 from datafarm.errors import ConfigError, InputError
 from datafarm.export.lerobot import DatasetSpec, LeRobotWriter
+from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import (
     MODES,
     PlannerHooks,
     alignment_record,
     check_mode,
-    json_safe,
     planner_hooks,
 )
 from datafarm.planning.tamp import PlanFailure, PlannerConfig, plan_task

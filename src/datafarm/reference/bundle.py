@@ -37,12 +37,12 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from torch import Tensor
 
 from datafarm import __version__
 from datafarm.errors import BundleVersionError, DataError, InputError
+from datafarm.jsonutil import json_safe as _json_safe
 from datafarm.reference.encoder import TrajectoryEncoder
 from datafarm.reference.gmm import GaussianMixtureModel, GMMConfig
 from datafarm.reference.latent import LatentConfig, LatentGaussian, TrajectoryCost
@@ -74,21 +74,6 @@ def latent_config_from_dict(d: dict[str, Any]) -> LatentConfig:
     kw = dict(d)
     kw["crops"] = CropSpec(**kw["crops"])
     return LatentConfig(**kw)
-
-
-def _json_safe(value: Any) -> Any:
-    """value with numpy scalars / arrays turned into Python ones and non-finite floats into None."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _write_json(path: Path, value: Any) -> None:

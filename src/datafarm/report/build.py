@@ -40,7 +40,6 @@ folder beside ``out`` and renamed into place when complete: a failure leaves not
 from __future__ import annotations
 
 import json
-import math
 import os
 import re
 import shutil
@@ -59,6 +58,7 @@ from rich.table import Table
 
 from datafarm import __version__
 from datafarm.errors import ConfigError, DataError, InputError
+from datafarm.jsonutil import json_safe as _json_safe
 from datafarm.reference.bundle import ReferenceModel
 from datafarm.reference.episode import resample
 from datafarm.reference.gmm import MOVING_SPEED_THRESHOLD, moving_frames
@@ -478,21 +478,6 @@ def project_space(
 
 
 # ---------------------------------------------------------------- metrics.json
-
-
-def _json_safe(value: Any) -> Any:
-    """value with numpy types turned into Python ones and non-finite floats into None."""
-    if isinstance(value, dict):
-        return {str(k): _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _json_safe(value.tolist())
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 def _profile_stats(profiles: np.ndarray) -> dict[str, list[float]]:
