@@ -10,7 +10,7 @@ import pytest
 from datafarm.errors import ConfigError, InputError
 from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode
-from datafarm.planning.tamp import _join, blend_corners, split_at, stroke_groups
+from datafarm.planning.tamp import blend_corners, join_segments, split_at, stroke_groups
 from datafarm.robot import HOME
 from datafarm.sim.execute import ArmSegment, GripperStep
 
@@ -52,7 +52,7 @@ def test_stroke_groups_split_at_gripper_steps() -> None:
 
 def test_join_shares_the_junction_sample_and_offsets_time() -> None:
     a, b = _seg(0.0, 0.5), _seg(0.5, 1.5, n=21)
-    q, t = _join([a.q, b.q], [a.t, b.t])
+    q, t = join_segments([a.q, b.q], [a.t, b.t])
     assert q.shape == (31, 7) and t.shape == (31,)
     assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(2.0)
     np.testing.assert_allclose(q[10], a.q[-1])

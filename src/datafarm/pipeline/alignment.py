@@ -42,7 +42,7 @@ from datafarm.align.path import PathConfig, path_cost
 from datafarm.align.retime import RetimeConfig, retime
 from datafarm.errors import ConfigError, InputError
 from datafarm.planning.endpoints import CostFn, EndpointChoice, raw_choice
-from datafarm.planning.tamp import PlannerConfig, Retimer, TaskPlan, stroke_groups
+from datafarm.planning.tamp import PlannerConfig, Retimer, TaskPlan, join_segments, stroke_groups
 from datafarm.planning.trajopt import ExtraCost
 from datafarm.reference.bundle import ReferenceModel
 from datafarm.sim.execute import ArmSegment
@@ -207,9 +207,8 @@ def boundary_speeds(t: np.ndarray, q: np.ndarray, fs: float = F_HZ) -> tuple[flo
 
 
 def _join(segs: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-    q = np.concatenate([segs[0][1]] + [s[1][1:] for s in segs[1:]])
-    offsets = np.cumsum([0.0] + [float(s[0][-1]) for s in segs[:-1]])
-    t = np.concatenate([segs[0][0]] + [s[0][1:] + o for s, o in zip(segs[1:], offsets[1:], strict=True)])
+    """(t, q) of consecutive timed pieces [(t_i, q_i)] joined (`tamp.join_segments`)."""
+    q, t = join_segments([q for _, q in segs], [t for t, _ in segs])
     return t, q
 
 

@@ -568,7 +568,7 @@ def _arm_steps(steps: list[Step], indices: list[int]) -> list[ArmSegment]:
     return out  # type: ignore[return-value]
 
 
-def _join(parts: list[np.ndarray], times: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def join_segments(parts: list[np.ndarray], times: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     """One path (n, 7) and its times (n,) from consecutive segments sharing their end samples."""
     q = np.concatenate([parts[0]] + [p[1:] for p in parts[1:]])
     offsets = np.cumsum([0.0] + [float(t[-1]) for t in times[:-1]])
@@ -632,7 +632,7 @@ def retime_strokes(
     paths, times = [], []
     for g in groups:
         segs = _arm_steps(steps, g)
-        q, t = _join([s.q for s in segs], [s.t for s in segs])
+        q, t = join_segments([s.q for s in segs], [s.t for s in segs])
         junctions = list(np.cumsum([len(s.q) - 1 for s in segs[:-1]]))
         paths.append(blend_corners(q, [int(j) for j in junctions], cfg.corner_radius))
         times.append(t)
