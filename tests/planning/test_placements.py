@@ -148,10 +148,17 @@ def test_sort_places_in_the_right_bowls_and_piles_toys() -> None:
             rel = np.linalg.inv(p.poses[a.region]) @ T
             assert np.hypot(*rel[:2, 3]) < CATALOG[a.region].inside.radius
             assert rel[2, 3] >= CATALOG[a.region].inside.floor_z - 1e-6
-    # Two toys do not fit side by side in one bowl: the later one rests on the earlier one.
+    # Two toys do not fit side by side in one bowl: the later one rests on the earlier one ...
     toys = [i for i, a in enumerate(res.actions) if a.region == "blue_bowl"]
     z = res.T_world_obj[:, toys, 2, 3]  # (K, 2)
     assert bool((z[:, 1] - z[:, 0] > 0.05).any())
+    # ... and the arrangements with the least overlap come first (a toy dropped onto the middle
+    # of the other rolls off it, over the rim): footprint gaps fall with the rank.
+    names = [res.actions[i].obj for i in toys]
+    T = res.T_world_obj.double().numpy()
+    gaps = np.array([_min_gap(names[0], T[k, toys[0]], names[1], T[k, toys[1]]) for k in range(len(res))])
+    assert np.all(np.diff(gaps) <= 0.003), gaps
+    assert gaps[0] > gaps[-1] + 0.01, gaps
 
 
 def test_placements_are_deterministic() -> None:

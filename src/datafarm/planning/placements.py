@@ -462,9 +462,15 @@ def _rowmax(v: Tensor) -> Tensor:
 
 
 def spread_score(params: Tensor, b: _Batch, cfg: PlacementConfig) -> Tensor:
-    """Smallest gap beyond the required clearance over all placed pairs and obstacles, capped (P,)."""
+    """Smallest gap beyond the required clearance over all placed pairs and obstacles, capped (P,).
+
+    Pairs in a pile (the same bowl) count with their plain gap, negative where they overlap: a
+    pile is allowed, but an arrangement side by side ranks first, and otherwise the one with the
+    least overlap (a toy dropped onto the middle of a round plush toy rolls off it and can go
+    over the bowl's rim).
+    """
     p_world = _world(params, b)
-    pair = _pair_gaps(p_world, b) - cfg.clearance
+    pair = torch.minimum(_pair_gaps(p_world, b) - cfg.clearance, _pair_gaps(p_world, b, piles_too=True))
     slack = pair.flatten(1).amin(-1) if pair[0].numel() else params.new_full((params.shape[0],), torch.inf)
     obs = _obstacle_gaps(p_world, b)
     if obs[0].numel():
