@@ -18,12 +18,14 @@ from datafarm.align.retime import (
     RetimeConfig,
     arc_length_path,
     c_traj_of_frames,
+    check_candidates,
     frame_counts,
     frame_groups,
     frame_times,
     group_rows,
     group_width,
     initial_durations,
+    limit_penalty,
     optimise_timing,
     pchip_eval,
     pchip_slopes,
@@ -80,7 +82,7 @@ def test_defaults_are_the_papers() -> None:
     ("field", "value"),
     [("n_intervals", 1), ("n_candidates", 0), ("lr_tau", 0.0), ("lambda_boundary", -1.0), ("v_grip", -0.1),
      ("duration_spread", 0.5), ("min_duration", 0.1), ("max_duration", 0.4), ("control_dt", 0.0),
-     ("velocity_scale", 1.5), ("fallback_growth", 1.0)],
+     ("velocity_scale", 1.5), ("fallback_growth", 1.0), ("lambda_limit", -1.0), ("limit_margin", 0.0)],
 )  # fmt: skip
 def test_bad_config_values_raise(field: str, value: float) -> None:
     with pytest.raises(ConfigError, match=field):
@@ -178,6 +180,35 @@ def test_objective_gradcheck_in_theta_and_tau() -> None:
         return retiming_objective(th, ta, path, cost, 50.0, 0.07).total
 
     assert torch.autograd.gradcheck(objective, (theta, tau), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_limit_penalty_is_zero_when_slow_and_positive_exactly_when_a_limit_is_broken() -> None:
+    """With margin 1 the penalty is positive exactly for the candidates `check_candidates` rejects."""
+    cost = _random_cost(0, torch.float64)
+    rng = np.random.default_rng(8)
+    path = arc_length_path([smooth_stroke(rng, 80, 0.8)]).rows(torch.zeros(6, dtype=torch.int64))
+    theta = torch.tensor(rng.normal(0.0, 1.0, (6, 64)))  # jerky timings ...
+    tau = torch.tensor([0.6, 0.9, 1.4, 2.5, 6.0, 30.0], dtype=torch.float64)  # ... fast to slow
+    cfg = RetimeConfig(limit_margin=1.0)
+    tau = torch.ceil(tau / cfg.control_dt) * cfg.control_dt
+    penalty = limit_penalty(theta, tau, path, cfg)
+    check = check_candidates(theta, tau, path, cost, cfg, 0.07)
+    np.testing.assert_array_equal((penalty > 0).numpy(), (~check.feasible).numpy())
+    assert bool((~check.feasible).any()) and bool(check.feasible.any())
+    assert float(penalty[-1]) == 0.0 and float(penalty[0]) > float(penalty[3])
+
+
+def test_limit_penalty_gradcheck_in_theta_and_tau() -> None:
+    """On straight paths: a polyline's kinks at its waypoints would trip the finite differences."""
+    rng = np.random.default_rng(9)
+    path = arc_length_path([np.stack([HOME, HOME + rng.normal(0.0, 0.5, 7)]) for _ in range(2)])
+    theta = torch.tensor(rng.normal(0.0, 1.5, (2, 64)), requires_grad=True)
+    tau = torch.tensor([0.733, 0.917], dtype=torch.float64, requires_grad=True)
+    cfg = RetimeConfig(limit_margin=0.5)
+    assert float(limit_penalty(theta, tau, path, cfg).detach().min()) > 0
+    assert torch.autograd.gradcheck(
+        lambda th, ta: limit_penalty(th, ta, path, cfg), (theta, tau), eps=1e-6, atol=1e-3, rtol=1e-4
+    )
 
 
 def test_boundary_speeds_are_mean_speeds_over_the_first_and_last_frame() -> None:
@@ -364,6 +395,27 @@ def test_boundary_penalty_pulls_boundary_speeds_to_v_grip(
             terms = retiming_objective(theta, tau, batch, cost, 0.0, 0.07)
         deviation[lam] = float((torch.cat([terms.v_start, terms.v_end]) - 0.07).abs().median())
     assert deviation[50.0] < 0.8 * deviation[0.0]
+
+
+def test_limit_penalty_keeps_fast_candidates_within_the_limits(
+    trained: tuple[TrajectoryCost, dict[str, float], list[np.ndarray]],  # noqa: F811
+) -> None:
+    """Initial durations that break the acceleration limit: with the penalty the optimised
+    candidates mostly end within the limits; without it almost all are rejected."""
+    cost = trained[0]
+    rng = np.random.default_rng(1)
+    path = arc_length_path([smooth_stroke(rng, 80, 0.9), smooth_stroke(rng, 80, 0.7)])
+    batch = path.rows(torch.arange(2).repeat_interleave(4))
+    feasible = {}
+    for lam in (100.0, 0.0):
+        cfg = RetimeConfig(iterations=40, n_candidates=4, nominal_speed=2.0, lambda_limit=lam)
+        tau0 = initial_durations(path.length, cfg).reshape(-1)
+        if lam:
+            start = check_candidates(torch.zeros(8, 64, dtype=torch.float64), tau0, batch, cost, cfg, 0.07)
+            assert float(start.feasible.double().mean()) <= 0.5
+        theta, tau = optimise_timing(batch, tau0, cost, cfg, 0.07)
+        feasible[lam] = float(check_candidates(theta, tau, batch, cost, cfg, 0.07).feasible.double().mean())
+    assert feasible[100.0] >= 0.75 and feasible[0.0] <= 0.25, feasible
 
 
 def test_batched_strokes_equal_one_at_a_time() -> None:

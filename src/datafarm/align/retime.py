@@ -33,6 +33,18 @@ v_start = 15 L s(1/15), v_end = 15 L (1 - s(tau - 1/15)). That is what a speed m
 15 Hz frames next to a gripper event sees (how v_grip = 0.07 rad/s was measured on the
 reference).
 
+**Limit penalty** (not in the paper, which only rejects candidates after optimisation):
+lambda_limit sum_k relu(r_k - margin)^2 is added to the optimised objective, r_k being the peak
+ratio over joints of |v| / v_max and |a| / a_max at control sample k (finite differences at
+control_dt, exactly what candidate selection checks; `limit_penalty`). Without it c_traj drives
+the time fractions of neighbouring intervals apart (adjacent ratios near e^2): the speed
+jitters between 15 Hz frames, which the encoder cannot see but the control-rate check does.
+Measured on the 6 strokes of bench/bench_retime.py with the demo model (150 iterations): 91 %
+of the candidates broke the acceleration limit (median peak ratio 1.7) and the uniform
+slow-down fallback then pulled boundary speeds far under v_grip; with the penalty (100, margin
+0.9) all 96 passed, median c_traj 3.4 -> 4.0, boundary speeds 0.08 rad/s. Set lambda_limit = 0
+for the paper's objective alone.
+
 **Optimisation**: Adam from `n_candidates` = 16 initial durations per stroke, log-spaced over
 [T0 / spread, T0 spread] around the nominal duration T0 = L / `nominal_speed`, theta = 0
 (constant path speed). The learning rate for tau applies to log tau (so a step changes tau by
@@ -101,8 +113,10 @@ class RetimeConfig:
     about 0.3), duration_spread, min_duration, max_duration (s): the initial durations and the
     range of tau. control_dt (s): the control timestep the limits are checked at (this
     project's planner samples at 0.01 s). velocity_scale, acceleration_scale: fractions of the
-    Franka limits to check against. fallback_growth, max_fallback_steps: the slow-down used
-    when no candidate satisfies the limits. fs: the encoder rate F.
+    Franka limits to check against. lambda_limit, limit_margin: the limit penalty added to the
+    optimised objective (not the paper's; see the module docstring, "Limit penalty"); 0
+    switches it off. fallback_growth, max_fallback_steps: the slow-down used when no
+    candidate satisfies the limits. fs: the encoder rate F.
     """
 
     n_intervals: int = 64
@@ -119,6 +133,8 @@ class RetimeConfig:
     control_dt: float = 0.01
     velocity_scale: float = 1.0
     acceleration_scale: float = 1.0
+    lambda_limit: float = 100.0
+    limit_margin: float = 0.9
     fallback_growth: float = 1.05
     max_fallback_steps: int = 60
     fs: float = F_HZ
@@ -135,6 +151,11 @@ class RetimeConfig:
         for name in ("lr_theta", "lr_tau", "nominal_speed", "fs"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"RetimeConfig.{name} must be positive, got {getattr(self, name)}")
+        if not self.lambda_limit >= 0 or not 0.0 < self.limit_margin <= 1.0:
+            raise ConfigError(
+                f"RetimeConfig needs lambda_limit >= 0 and limit_margin in (0, 1], got "
+                f"{self.lambda_limit}, {self.limit_margin}"
+            )
         if not self.lambda_boundary >= 0 or (self.v_grip is not None and not self.v_grip >= 0):
             raise ConfigError("RetimeConfig: lambda_boundary and v_grip must be >= 0")
         if not self.duration_spread >= 1 or not self.fallback_growth > 1:
@@ -452,6 +473,28 @@ def retiming_objective(
 # ---------------------------------------------------------------- optimisation
 
 
+def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig) -> Tensor:
+    """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, with r_k the peak
+    ratio over joints of |v| / v_max and of |a| / a_max by finite differences at control_dt
+    (what `check_candidates` tests): theta (B, M), tau (B,) -> (B,). Differentiable in theta
+    and tau (the number of samples, floor(tau / dt) + 1, is not)."""
+    dt = config.control_dt
+    n = torch.floor(tau.detach() / dt + TIME_TOL).to(torch.int64) + 1  # (B,)
+    k = torch.arange(int(n.max()), dtype=tau.dtype, device=tau.device)
+    t = torch.minimum(k[None, :] * dt, tau[:, None])  # (B, N); padding repeats tau (zero steps)
+    q = path(time_scaling(theta, tau, t))  # (B, N, 7)
+    limits = _scaled_limits(config)
+    v_max = torch.tensor(limits.v_max, dtype=q.dtype, device=q.device)
+    a_max = torch.tensor(limits.a_max, dtype=q.dtype, device=q.device)
+    v = (q[:, 1:] - q[:, :-1]) / dt  # (B, N - 1, 7)
+    a = (v[:, 1:] - v[:, :-1]) / dt  # (B, N - 2, 7)
+    valid_a = k[None, :-2] < (n - 2)[:, None]  # padding's zero steps would fake a stop
+    margin = config.limit_margin
+    over_v = torch.relu((v.abs() / v_max).amax(-1) - margin) ** 2
+    over_a = torch.relu((a.abs() / a_max).amax(-1) - margin) ** 2 * valid_a
+    return over_v.sum(-1) + over_a.sum(-1)
+
+
 def initial_durations(length: Tensor, config: RetimeConfig) -> Tensor:
     """Initial durations (S, C): C log-spaced values in [T0 / spread, T0 spread], T0 = L / nominal_speed.
 
@@ -481,11 +524,13 @@ def optimise_timing(
     lo, hi = math.log(config.min_duration), math.log(config.max_duration)
     for _ in range(config.iterations):
         opt.zero_grad(set_to_none=True)
-        terms = retiming_objective(
-            theta, log_tau.exp(), path, model, config.lambda_boundary, v_grip, config.fs
-        )
+        tau = log_tau.exp()
+        terms = retiming_objective(theta, tau, path, model, config.lambda_boundary, v_grip, config.fs)
+        total = terms.total
+        if config.lambda_limit > 0:
+            total = total + config.lambda_limit * limit_penalty(theta, tau, path, config)
         # Rows are independent, so the gradient of the sum is each row's own gradient.
-        terms.total.sum().backward()
+        total.sum().backward()
         opt.step()
         with torch.no_grad():
             log_tau.clamp_(lo, hi)
