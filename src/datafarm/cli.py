@@ -132,6 +132,7 @@ def generate_cmd(
     no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
     max_attempts: int | None = typer.Option(None, "--max-attempts", min=1, help="Seeds to try (4 n)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset already at --out."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes running attempts side by side."),
 ) -> None:
     """Generate demonstrations: scene -> TAMP plan -> MuJoCo execution -> rubric -> LeRobot dataset."""
     from rich.console import Console
@@ -151,7 +152,7 @@ def generate_cmd(
 
         summary = generate(
             task, mode, n, seed, out, fmt, model, images=not no_images, progress=on_attempt,
-            max_attempts=max_attempts, overwrite=overwrite,
+            max_attempts=max_attempts, overwrite=overwrite, workers=workers,
         )  # fmt: skip
     table = Table(title=f"datafarm generate {task} --mode {mode} -> {summary.root}")
     table.add_column("item")

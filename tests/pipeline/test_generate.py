@@ -30,6 +30,8 @@ def test_bad_options_are_input_errors(tmp_path: Path) -> None:
         GenerateConfig(task="stack")
     with pytest.raises(InputError, match="--format"):
         GenerateConfig(task="plate", fmt="v20")
+    with pytest.raises(InputError, match="--workers"):
+        GenerateConfig(task="plate", workers=0)
     with pytest.raises(InputError, match="generation seeds"):
         generate("plate", n=2, seed=EVAL_SEED_START - 1, out=tmp_path / "d")
 
@@ -53,6 +55,40 @@ def test_failures_are_counted_logged_and_the_config_saved(tmp_path: Path) -> Non
     assert [row["outcome"] for row in log] == ["no IK", "no IK"]
     assert (root / "meta" / "alignment.jsonl").read_text() == ""  # no episode, no record
     assert summary.stage_seconds["plan"] > 0 and summary.stage_seconds["write"] == 0
+
+
+def test_worker_processes_log_every_attempt_in_seed_order(tmp_path: Path) -> None:
+    """The same never-IK planner with 2 worker processes: 3 attempts, logged in seed order."""
+    planner = PlannerConfig(min_tcp_height=0.2, max_skeletons=1, max_placements=1)
+    root = tmp_path / "d"
+    summary = generate(
+        "plate", n=1, seed=5, out=root, images=False, max_attempts=3, planner=planner, workers=2
+    )
+    assert summary.successes == 0 and summary.failures == {"no IK": 3}
+    log = [json.loads(line) for line in (root / "meta" / "generate_log.jsonl").read_text().splitlines()]
+    assert [row["seed"] for row in log] == [5, 6, 7]
+    assert json.loads((root / "meta" / "datafarm.json").read_text())["config"]["workers"] == 2
+
+
+@pytest.mark.slow
+def test_two_workers_write_the_same_dataset_as_one(tmp_path: Path) -> None:
+    """Tray seeds 0 and 1 (each plans in seconds) with 1 and with 2 worker processes: the same
+    episodes in the same order, the same frames."""
+    from datafarm.reference.readers import read_episodes
+
+    torch.set_num_threads(1)  # the workers' setting: the same floating-point paths
+    eps = {}
+    for workers in (1, 2):
+        root = tmp_path / f"w{workers}"
+        summary = generate("tray", n=2, seed=0, out=root, images=False, max_attempts=3, workers=workers)
+        assert summary.successes == 2
+        eps[workers] = list(read_episodes(root))
+        lines = (root / "meta" / "alignment.jsonl").read_text().splitlines()
+        assert [json.loads(line)["episode_index"] for line in lines] == [0, 1]
+    assert [e.source for e in eps[1]] == [e.source for e in eps[2]]
+    for a, b in zip(eps[1], eps[2], strict=True):
+        assert a.num_frames == b.num_frames
+        np.testing.assert_allclose(a.joint_position, b.joint_position, atol=1e-6)
 
 
 @pytest.mark.slow

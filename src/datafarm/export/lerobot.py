@@ -268,7 +268,7 @@ def _json(obj: Any) -> bytes:
 
 
 @dataclass(frozen=True)
-class _Prepared:
+class PreparedEpisode:
     """One checked episode: its Arrow table (without the dataset-level indices) and stats."""
 
     columns: dict[str, pa.Array]
@@ -314,8 +314,12 @@ def _vector_column(x: np.ndarray, width: int) -> pa.Array:
     return pa.FixedSizeListArray.from_arrays(flat, width)
 
 
-def _prepare(ep: Episode, images: Mapping[str, np.ndarray] | None, spec: DatasetSpec) -> _Prepared:
-    """Check one episode against the spec and build its frame columns and statistics."""
+def prepare_episode(
+    ep: Episode, images: Mapping[str, np.ndarray] | None, spec: DatasetSpec
+) -> PreparedEpisode:
+    """Check one episode against the spec and build its frame columns (images PNG-encoded) and
+    statistics: the expensive half of writing, which a worker process can do
+    (`LeRobotWriter.add_prepared` commits the result)."""
     T, src = ep.num_frames, ep.source
     if ep.actions is None:
         raise InputError(f"episode {src!r}: field 'actions' is missing")
@@ -351,7 +355,7 @@ def _prepare(ep: Episode, images: Mapping[str, np.ndarray] | None, spec: Dataset
     cols["timestamp"], stats["timestamp"] = pa.array(ts), _vector_stats(ts)
     cols["frame_index"] = pa.array(np.arange(T, dtype=np.int64))
     stats["frame_index"] = _vector_stats(np.arange(T))
-    return _Prepared(columns=cols, stats=stats, length=T, task=ep.instruction)
+    return PreparedEpisode(columns=cols, stats=stats, length=T, task=ep.instruction)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -431,8 +435,20 @@ class LeRobotWriter:
         if images is not None and len(images) != len(episodes):
             raise InputError(f"got {len(images)} image sets for {len(episodes)} episodes")
         prepared = [
-            _prepare(ep, None if images is None else images[i], self.spec) for i, ep in enumerate(episodes)
+            prepare_episode(ep, None if images is None else images[i], self.spec)
+            for i, ep in enumerate(episodes)
         ]
+        return self.add_prepared(prepared)
+
+    def add_prepared(self, prepared: Sequence[PreparedEpisode]) -> list[int]:
+        """Append episodes already checked and encoded by `prepare_episode` (with this writer's
+        spec), committed at once; returns their episode indices."""
+        expected = {f.name for f in self.schema} - {"episode_index", "index", "task_index"}
+        for p in prepared:
+            if set(p.columns) != expected:
+                raise InputError(
+                    f"prepared episode has fields {sorted(p.columns)}, the dataset has {sorted(expected)}"
+                )
         if self.spec.version == "v2.1":
             return self._commit_v21(prepared)
         return self._commit_v30(prepared)
@@ -442,7 +458,7 @@ class LeRobotWriter:
     def _task_index(self, task: str) -> int:
         return self._state.tasks.setdefault(task, len(self._state.tasks))
 
-    def _table(self, p: _Prepared, episode_index: int, start: int) -> pa.Table:
+    def _table(self, p: PreparedEpisode, episode_index: int, start: int) -> pa.Table:
         """Frame table of one episode with its dataset-level indices, in schema order."""
         T = p.length
         cols = dict(p.columns)
@@ -451,13 +467,13 @@ class LeRobotWriter:
         cols["task_index"] = pa.array(np.full(T, self._task_index(p.task), dtype=np.int64))
         return pa.Table.from_arrays([cols[f.name] for f in self.schema], schema=self.schema)
 
-    def _full_stats(self, p: _Prepared, table: pa.Table) -> dict[str, dict[str, np.ndarray]]:
+    def _full_stats(self, p: PreparedEpisode, table: pa.Table) -> dict[str, dict[str, np.ndarray]]:
         stats = dict(p.stats)
         for key in ("episode_index", "index", "task_index"):
             stats[key] = _vector_stats(table.column(key).to_numpy())
         return {k: stats[k] for k in self.features}
 
-    def _record(self, p: _Prepared, stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
+    def _record(self, p: PreparedEpisode, stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
         episode = {"episode_index": len(self._state.episodes), "tasks": [p.task], "length": p.length}
         self._state.episodes.append(episode)
         self._state.episode_stats.append(stats)
@@ -501,7 +517,7 @@ class LeRobotWriter:
 
     # ----- v2.1: one parquet file per episode, jsonl metadata
 
-    def _commit_v21(self, prepared: Sequence[_Prepared]) -> list[int]:
+    def _commit_v21(self, prepared: Sequence[PreparedEpisode]) -> list[int]:
         indices = []
         for p in prepared:
             index = len(self._state.episodes)
@@ -528,7 +544,9 @@ class LeRobotWriter:
         self._state.file_key = (chunk + 1, 0) if file == self.spec.chunks_size - 1 else (chunk, file + 1)
         self._state.file_tables, self._state.file_rows = [], []
 
-    def _episode_row(self, episode: dict[str, Any], p: _Prepared, stats: dict[str, Any]) -> dict[str, Any]:
+    def _episode_row(
+        self, episode: dict[str, Any], p: PreparedEpisode, stats: dict[str, Any]
+    ) -> dict[str, Any]:
         chunk, file = self._state.file_key
         row: dict[str, Any] = {
             "episode_index": episode["episode_index"],
@@ -553,7 +571,7 @@ class LeRobotWriter:
         rows = pa.Table.from_pylist(self._state.file_rows)
         _atomic_table(self.root / V30_EPISODES_PATH.format(chunk_index=chunk, file_index=file), rows)
 
-    def _commit_v30(self, prepared: Sequence[_Prepared]) -> list[int]:
+    def _commit_v30(self, prepared: Sequence[PreparedEpisode]) -> list[int]:
         indices, touched = [], False
         for p in prepared:
             if len(self._state.file_tables) == self.spec.episodes_per_file:

@@ -8,7 +8,9 @@ trace with the task's rubric. Only rubric successes are written to the dataset
 (`LeRobotWriter.add_episode`, committed atomically one by one); every failure is counted by
 reason ("no skeleton", "no placement", "no IK", "motion failure", "execution failure",
 "rubric failure") and logged with its detail. The run stops at `n` successes or after
-`max_attempts` attempts (default 4 n).
+`max_attempts` attempts (default 4 n). With `workers` > 1, attempts run in that many spawned
+processes (one core each), which plan, execute, score and encode (`prepare_episode`); this
+process commits their outcomes in seed order.
 
 Time is accounted per stage: plan (the planner), execute (physics and capture, minus
 rendering), render (the cameras), write (the dataset). The run configuration is saved beside
@@ -23,18 +25,19 @@ object per line, with its `episode_index` and `seed`).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, TextIO
+from typing import Any
 
 from datafarm import __version__
 from datafarm.errors import ConfigError, InputError
-from datafarm.export.lerobot import DatasetSpec, LeRobotWriter
+from datafarm.export.lerobot import DatasetSpec, LeRobotWriter, PreparedEpisode, prepare_episode
 from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import (
     MODES,
@@ -70,6 +73,7 @@ class GenerateConfig:
     max_attempts: int | None = None
     overwrite: bool = False
     model: str | None = None
+    workers: int = 1
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -80,6 +84,8 @@ class GenerateConfig:
             raise InputError(f"--format must be one of {sorted(FORMATS)}, got {self.fmt!r}")
         if self.n < 1:
             raise InputError(f"--n must be >= 1, got {self.n}")
+        if self.workers < 1:
+            raise InputError(f"--workers must be >= 1, got {self.workers}")
         if self.max_attempts is not None and self.max_attempts < self.n:
             raise ConfigError(f"max_attempts ({self.max_attempts}) must be >= n ({self.n})")
 
@@ -133,52 +139,103 @@ def _stage_times(plan_s: float, ex: ExecutionResult | None, write_s: float) -> d
     }
 
 
+@dataclass(frozen=True)
+class AttemptOutcome:
+    """One attempt, ready to be written: its record, and on success the episode encoded for the
+    dataset (`prepare_episode`) and its alignment record (without the episode index)."""
+
+    record: AttemptRecord
+    prepared: PreparedEpisode | None = None
+    alignment: dict[str, Any] | None = None
+
+
 def attempt(
     task: str,
     seed: int,
-    writer: LeRobotWriter | None,
+    spec: DatasetSpec | None,
     images: bool,
-    planner: PlannerConfig | None = None,
-    execution: ExecutionConfig | None = None,
+    hooks: PlannerHooks,
     mode: str = "raw",
     model: ReferenceModel | None = None,
-    hooks: PlannerHooks | None = None,
-    alignment_log: TextIO | None = None,
-) -> AttemptRecord:
-    """Plan, execute, score and (on success, when `writer` is given) write one seed's demonstration.
-
-    hooks: the planner seams of `mode` (built from `model` when None); on success the episode's
-    alignment record is written to `alignment_log` when given.
+    execution: ExecutionConfig | None = None,
+) -> AttemptOutcome:
+    """Plan, execute and score one seed's demonstration; on success encode it for `spec` (the
+    dataset's; None: do not encode). Nothing is written: `generate` commits outcomes in seed
+    order, whichever process ran them. The "write" time is the encoding's.
     """
-    hk = hooks or planner_hooks(mode, model, planner)
-    hk.clock.reset()
+    hooks.clock.reset()
     scene = sample_scene(task, seed)
     t0 = time.perf_counter()
-    result = plan_task(scene, hk.planner, hk.endpoint_cost, hk.extra_path_cost, hk.retimer)
+    result = plan_task(scene, hooks.planner, hooks.endpoint_cost, hooks.extra_path_cost, hooks.retimer)
     plan_s = time.perf_counter() - t0
     if isinstance(result, PlanFailure):
-        return AttemptRecord(seed, result.reason, result.detail, _stage_times(plan_s, None, 0.0))
+        times = _stage_times(plan_s, None, 0.0)
+        return AttemptOutcome(AttemptRecord(seed, result.reason, result.detail, times))
     station = Station(scene.objects)
     source = f"datafarm:{task}:{mode}:seed{seed:06d}"
     ex = execute(station, result.plan, scene.instruction, source, execution, RecorderConfig(images=images))
     if ex.failure is not None:
-        return AttemptRecord(seed, "execution failure", ex.failure.reason, _stage_times(plan_s, ex, 0.0))
+        times = _stage_times(plan_s, ex, 0.0)
+        return AttemptOutcome(AttemptRecord(seed, "execution failure", ex.failure.reason, times))
     rubric = score(task, ex.recording.trace)
     if not rubric.success:
         detail = "unmet subgoals: " + ", ".join(rubric.failed())
         times = _stage_times(plan_s, ex, 0.0)
-        return AttemptRecord(seed, "rubric failure", detail, times, subgoals=dict(rubric.subgoals))
+        failed = AttemptRecord(seed, "rubric failure", detail, times, subgoals=dict(rubric.subgoals))
+        return AttemptOutcome(failed)
     t1 = time.perf_counter()
-    index = writer.add_episode(ex.recording.episode, images=ex.recording.images) if writer else None
-    if alignment_log is not None:
-        rec = alignment_record(result, model, mode, hk.clock.seconds)
-        alignment_log.write(json.dumps(json_safe(rec | {"episode_index": index, "seed": seed})) + "\n")
-        alignment_log.flush()
-    write_s = time.perf_counter() - t1
-    return AttemptRecord(
-        seed, "success", "", _stage_times(plan_s, ex, write_s), ex.recording.num_frames,
-        dict(rubric.subgoals), index,
+    rec = ex.recording
+    prepared = prepare_episode(rec.episode, rec.images, spec) if spec is not None else None
+    alignment = json_safe(alignment_record(result, model, mode, hooks.clock.seconds) | {"seed": seed})
+    record = AttemptRecord(
+        seed, "success", "", _stage_times(plan_s, ex, time.perf_counter() - t1), rec.num_frames,
+        dict(rubric.subgoals),
     )  # fmt: skip
+    return AttemptOutcome(record, prepared, alignment)
+
+
+# ---------------------------------------------------------------- worker processes
+
+# Each worker process builds its planner hooks once (`_init_worker`) and then runs attempts.
+_WORKER: dict[str, Any] = {}
+
+
+def _init_worker(
+    task: str, mode: str, model: str | None, planner: PlannerConfig | None, spec: DatasetSpec, images: bool
+) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker
+    reference = ReferenceModel.load(model) if model is not None else None
+    _WORKER.update(
+        task=task, mode=mode, model=reference, spec=spec, images=images,
+        hooks=planner_hooks(mode, reference, planner),
+    )  # fmt: skip
+
+
+def _worker_attempt(seed: int) -> AttemptOutcome:
+    w = _WORKER
+    return attempt(w["task"], seed, w["spec"], w["images"], w["hooks"], w["mode"], w["model"])
+
+
+def _outcomes(
+    seeds: Sequence[int], workers: int, run_here: Callable[[int], AttemptOutcome], init_args: tuple[Any, ...]
+) -> Generator[AttemptOutcome, None, None]:
+    """Outcomes of `seeds` in seed order: run here one by one, or by `workers` processes (each
+    takes the next seed when it is free). Closing the iterator stops the workers."""
+    if workers == 1:
+        yield from (run_here(s) for s in seeds)
+        return
+    import multiprocessing
+
+    # spawn: fresh interpreters (no forked torch/OpenMP or GL state); the pool is terminated
+    # as soon as the caller has its successes, so seeds still running are abandoned.
+    pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, init_args)
+    try:
+        yield from pool.imap(_worker_attempt, seeds, chunksize=1)
+    finally:
+        pool.terminate()
+        pool.join()
 
 
 # ---------------------------------------------------------------- the run
@@ -206,15 +263,19 @@ def generate(
     max_attempts: int | None = None,
     overwrite: bool = False,
     planner: PlannerConfig | None = None,
+    workers: int = 1,
 ) -> GenerateSummary:
     """Generate `n` successful demonstrations of `task` into the LeRobot dataset at `out`.
 
+    workers: processes that run attempts side by side (`_outcomes`; 1: all in this process).
+    Outcomes are committed in seed order whichever worker finished first, so the dataset holds
+    the first `n` successes in seed order, as with one worker.
     progress(successes, attempts, record) is called after every attempt. Raises InputError /
     ConfigError on bad options (before anything is written) and DataError when `out` already
     holds a dataset and `overwrite` is False.
     """
     check_mode(mode, model is not None)
-    cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model)
+    cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers)
     reference = ReferenceModel.load(model) if model is not None else None
     hooks = planner_hooks(mode, reference, planner)
     pcfg = hooks.planner
@@ -231,19 +292,34 @@ def generate(
     records: list[AttemptRecord] = []
     successes = 0
     log_path = root / "meta" / "generate_log.jsonl"
+
+    def run_here(s: int) -> AttemptOutcome:
+        return attempt(task, s, spec, images, hooks, mode, reference)
+
+    outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, model, planner, spec, images))
     with log_path.open("w") as log_file, (root / "meta" / "alignment.jsonl").open("w") as align_file:
-        for s in seeds:
-            rec = attempt(task, s, writer, images, pcfg, None, mode, reference, hooks, align_file)
-            records.append(rec)
-            successes += rec.outcome == "success"
-            log_file.write(json.dumps(asdict(rec)) + "\n")
-            log_file.flush()
-            if rec.outcome != "success":
-                log.info("seed %d: %s: %s", s, rec.outcome, rec.detail)
-            if progress is not None:
-                progress(successes, len(records), rec)
-            if successes >= n:
-                break
+        try:
+            for out_s in outcomes:
+                rec = out_s.record
+                if out_s.prepared is not None:
+                    t0 = time.perf_counter()
+                    (index,) = writer.add_prepared([out_s.prepared])
+                    seconds = rec.seconds | {"write": rec.seconds["write"] + time.perf_counter() - t0}
+                    rec = dataclasses.replace(rec, episode_index=index, seconds=seconds)
+                    align_file.write(json.dumps((out_s.alignment or {}) | {"episode_index": index}) + "\n")
+                    align_file.flush()
+                records.append(rec)
+                successes += rec.outcome == "success"
+                log_file.write(json.dumps(asdict(rec)) + "\n")
+                log_file.flush()
+                if rec.outcome != "success":
+                    log.info("seed %d: %s: %s", rec.seed, rec.outcome, rec.detail)
+                if progress is not None:
+                    progress(successes, len(records), rec)
+                if successes >= n:
+                    break
+        finally:
+            outcomes.close()
     failures = Counter(r.outcome for r in records if r.outcome != "success")
     stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
     return GenerateSummary(
