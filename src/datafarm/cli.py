@@ -206,6 +206,7 @@ def demo_cmd(
     seed: int = typer.Option(0, "--seed", min=0, help="Seed of every stage."),
     ablations: bool = typer.Option(False, "--ablations", help="Also generate the three ablation modes."),
     no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes generating demonstrations."),
 ) -> None:
     """The main job on the built-in data: corpus -> reference model -> raw and datafarm data -> report.
 
@@ -213,7 +214,7 @@ def demo_cmd(
     """
     from datafarm.pipeline.demo import DemoConfig, run_demo
 
-    cfg = DemoConfig(out, task, n, episodes, seed, ablations, images=not no_images)
+    cfg = DemoConfig(out, task, n, episodes, seed, ablations, images=not no_images, workers=workers)
     result = run_demo(cfg, say=typer.echo)
     typer.echo(f"reference corpus: {result.reference}")
     typer.echo(f"reference model:  {result.model}")

@@ -40,7 +40,10 @@ class DemoConfig:
     """What the demo runs (defaults: fit in a few minutes, the whole demo inside ~15 minutes on 2 cores).
 
     episodes: reference corpus size; task, n: the task and successful demonstrations per mode;
-    ablations: also generate the three ablation modes; images: record the camera images.
+    ablations: also generate the three ablation modes; images: record the camera images;
+    workers: processes generating demonstrations side by side (`generate`'s; the default uses
+    both cores of the reference machine). Workers do not change the data, so they are not
+    part of any stage's cache key.
     """
 
     out: str = "runs/demo"
@@ -51,10 +54,13 @@ class DemoConfig:
     ablations: bool = False
     images: bool = True
     fmt: str = "v21"
+    workers: int = 2
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
             raise ConfigError(f"demo task must be one of {list(TASKS)}, got {self.task!r}")
+        if self.workers < 1:
+            raise ConfigError(f"demo needs workers >= 1, got {self.workers}")
         if self.n < 1 or self.episodes < 20:
             raise ConfigError(f"demo needs n >= 1 and episodes >= 20, got {self.n}, {self.episodes}")
 
@@ -167,7 +173,7 @@ def run_demo(config: DemoConfig | None = None, say: Say = print) -> DemoResult:
                     progress=lambda done, tried, rec: bar.update(
                         job, completed=done, description=f"{cfg.task} ({mode}): {tried} tried, successes"
                     ),
-                    overwrite=True,
+                    overwrite=True, workers=cfg.workers,
                 )  # fmt: skip
             say(
                 f"{cfg.task} ({mode}): {summary.successes} / {len(summary.attempts)} attempts succeeded "
