@@ -32,6 +32,7 @@ from datafarm.align.retime import (
     resolve_v_grip,
     retime,
     retiming_objective,
+    spline_accelerations,
     split_strokes,
     time_fractions,
     time_scaling,
@@ -65,6 +66,18 @@ def distance_to_polyline(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
 def finite_difference_ratios(q: np.ndarray, dt: float) -> tuple[float, float]:
     v = np.diff(q, axis=0) / dt
     a = np.diff(v, axis=0) / dt
+    return float((np.abs(v) / LIMITS.v_max).max()), float((np.abs(a) / LIMITS.a_max).max())
+
+
+def executed_ratios(t: np.ndarray, q: np.ndarray) -> tuple[float, float]:
+    """Peak limit ratios as the planner's checker measures them for (t, q): its cubic spline
+    through the samples, finite differences on its 2 ms grid."""
+    from datafarm.planning.feasibility import derivative_grid
+    from datafarm.planning.timing import TimedTrajectory
+
+    _, qs, h = derivative_grid(TimedTrajectory(t, q), 0.002, "cubic")
+    v = np.diff(qs, axis=0) / h
+    a = np.diff(v, axis=0) / h
     return float((np.abs(v) / LIMITS.v_max).max()), float((np.abs(a) / LIMITS.a_max).max())
 
 
@@ -183,19 +196,37 @@ def test_objective_gradcheck_in_theta_and_tau() -> None:
 
 
 def test_limit_penalty_is_zero_when_slow_and_positive_exactly_when_a_limit_is_broken() -> None:
-    """With margin 1 the penalty is positive exactly for the candidates `check_candidates` rejects."""
+    """With margin 1 the penalty is positive for the candidates `check_candidates` rejects and
+    zero for those it accepts (up to 2 %: the penalty's spline is the checker's up to its ends)."""
     cost = _random_cost(0, torch.float64)
     rng = np.random.default_rng(8)
     path = arc_length_path([smooth_stroke(rng, 80, 0.8)]).rows(torch.zeros(6, dtype=torch.int64))
     theta = torch.tensor(rng.normal(0.0, 1.0, (6, 64)))  # jerky timings ...
     tau = torch.tensor([0.6, 0.9, 1.4, 2.5, 6.0, 30.0], dtype=torch.float64)  # ... fast to slow
-    cfg = RetimeConfig(limit_margin=1.0)
+    cfg = RetimeConfig(limit_margin=1.0, accept_ratio=1.0)
     tau = torch.ceil(tau / cfg.control_dt) * cfg.control_dt
-    penalty = limit_penalty(theta, tau, path, cfg)
+    penalty = limit_penalty(theta, tau, path, cfg).numpy()
     check = check_candidates(theta, tau, path, cost, cfg, 0.07)
-    np.testing.assert_array_equal((penalty > 0).numpy(), (~check.feasible).numpy())
-    assert bool((~check.feasible).any()) and bool(check.feasible.any())
+    peak = torch.maximum(check.v_ratio, check.a_ratio).numpy()
+    assert np.all(penalty[peak > 1.02] > 0) and np.all(penalty[peak < 0.98] == 0), (peak, penalty)
+    assert bool((peak > 1.02).any()) and bool((peak < 0.98).any())
     assert float(penalty[-1]) == 0.0 and float(penalty[0]) > float(penalty[3])
+
+
+def test_spline_accelerations_are_the_cubic_splines_knot_accelerations() -> None:
+    """Inside (10 samples from the ends) they match scipy's CubicSpline to 0.5 % of the peak, and
+    the peaks exceed the finite differences' (why the executed check is not the FD one)."""
+    from scipy.interpolate import CubicSpline
+
+    rng = np.random.default_rng(10)
+    n, dt = 300, 0.01
+    q = np.cumsum(np.cumsum(rng.normal(size=(n, 7)), 0), 0) * 1e-4
+    knots = CubicSpline(np.arange(n) * dt, q)(np.arange(n) * dt, 2)[1:-1]  # (n - 2, 7)
+    fd = np.diff(q, 2, axis=0) / dt**2
+    ours = spline_accelerations(torch.tensor(fd)[None], torch.ones(1, n - 2, dtype=torch.bool))[0].numpy()
+    peak = np.abs(knots).max()
+    assert np.abs(ours - knots)[10:-10].max() < 0.005 * peak
+    assert np.abs(ours).max() > 1.2 * np.abs(fd).max()
 
 
 def test_limit_penalty_gradcheck_in_theta_and_tau() -> None:
@@ -339,7 +370,9 @@ def check_retimed(out: list, strokes: list[np.ndarray], dt: float) -> None:
         np.testing.assert_allclose(np.diff(o.t), dt, atol=1e-9)
         v_ratio, a_ratio = finite_difference_ratios(o.q, dt)
         assert v_ratio <= 1.0 and a_ratio <= 1.0
-        assert o.record.v_ratio == pytest.approx(v_ratio) and o.record.a_ratio == pytest.approx(a_ratio)
+        v_exec, a_exec = executed_ratios(o.t, o.q)  # as the planner's checker measures them
+        assert max(v_exec, a_exec) <= RetimeConfig().accept_ratio + 1e-9
+        assert o.record.v_ratio == pytest.approx(v_exec) and o.record.a_ratio == pytest.approx(a_exec)
         k = np.arange(math.floor(o.duration * FS + 1e-9) + 1)
         np.testing.assert_allclose(o.t15[: len(k)], k / FS, atol=1e-12)
         assert o.duration == pytest.approx(o.record.tau)
@@ -408,7 +441,7 @@ def test_limit_penalty_keeps_fast_candidates_within_the_limits(
     batch = path.rows(torch.arange(2).repeat_interleave(4))
     feasible = {}
     for lam in (100.0, 0.0):
-        cfg = RetimeConfig(iterations=40, n_candidates=4, nominal_speed=2.0, lambda_limit=lam)
+        cfg = RetimeConfig(iterations=80, n_candidates=4, nominal_speed=1.5, lambda_limit=lam)
         tau0 = initial_durations(path.length, cfg).reshape(-1)
         if lam:
             start = check_candidates(torch.zeros(8, 64, dtype=torch.float64), tau0, batch, cost, cfg, 0.07)

@@ -35,15 +35,15 @@ reference).
 
 **Limit penalty** (not in the paper, which only rejects candidates after optimisation):
 lambda_limit sum_k relu(r_k - margin)^2 is added to the optimised objective, r_k being the peak
-ratio over joints of |v| / v_max and |a| / a_max at control sample k (finite differences at
-control_dt, exactly what candidate selection checks; `limit_penalty`). Without it c_traj drives
+ratio over joints of |v| / v_max at control sample k and of |a| / a_max of the executor's cubic
+spline through the samples (`limit_penalty`, `spline_accelerations`). Without it c_traj drives
 the time fractions of neighbouring intervals apart (adjacent ratios near e^2): the speed
-jitters between 15 Hz frames, which the encoder cannot see but the control-rate check does.
-Measured on the 6 strokes of bench/bench_retime.py with the demo model (150 iterations): 91 %
-of the candidates broke the acceleration limit (median peak ratio 1.7) and the uniform
-slow-down fallback then pulled boundary speeds far under v_grip; with the penalty (100, margin
-0.9) all 96 passed, median c_traj 3.4 -> 4.0, boundary speeds 0.08 rad/s. Set lambda_limit = 0
-for the paper's objective alone.
+jitters between 15 Hz frames, which the encoder cannot see but the limits can. Measured on the
+6 strokes of bench/bench_retime.py with the demo model (150 iterations): 91 % of the
+candidates broke the acceleration limit (median peak ratio 1.7 by finite differences at the
+control step) and the uniform slow-down fallback then pulled boundary speeds far under v_grip;
+with the penalty all 96 passed the executed check, median c_traj 3.4 -> 4.3, boundary speeds
+0.08 rad/s. Set lambda_limit = 0 for the paper's objective alone.
 
 **Optimisation**: Adam from `n_candidates` = 16 initial durations per stroke, log-spaced over
 [T0 / spread, T0 spread] around the nominal duration T0 = L / `nominal_speed`, theta = 0
@@ -58,12 +58,15 @@ iterations and the convolution kernels prepared for them are reused.
 
 **Candidate selection**: each candidate's duration is rounded up to whole control steps (a
 uniform slow-down, which only lowers speeds and accelerations), it is sampled at `control_dt`
-and rejected if a finite-difference joint velocity or acceleration exceeds the Franka limits
-(scaled by the config's scales; the stroke's own samples only: a stroke starts and ends at the
-boundary speed, not at rest). Survivors are sampled at exactly 15 Hz and ranked by c_traj; the
-lowest is returned. If none survives, the candidate of lowest c_traj is slowed down uniformly
-(tau multiplied by max(velocity ratio, sqrt(acceleration ratio)) times `fallback_growth`) until
-it satisfies the limits, so a limit-violating trajectory is never returned.
+and checked the way it will be executed and re-checked by the planner: a cubic spline through
+the control samples, velocities and accelerations by finite differences on a 2 ms grid
+(`executed_limit_ratios`; the finite differences of the 0.01 s samples themselves read the
+spline's acceleration peaks up to ~1.5x too low). It is rejected over `accept_ratio` (0.95) of
+a limit, which leaves headroom for the planner's check of each segment piece (a spline fitted
+to a piece differs near the piece's ends). Survivors are sampled at exactly 15 Hz and ranked by
+c_traj; the lowest is returned. If none survives, the candidate of lowest c_traj is slowed down
+uniformly (tau multiplied by max(velocity ratio, sqrt(acceleration ratio)) / accept_ratio times
+`fallback_growth`) until it passes, so a limit-violating trajectory is never returned.
 """
 
 from __future__ import annotations
@@ -80,6 +83,8 @@ import torch
 from torch import Tensor, nn
 
 from datafarm.errors import ConfigError, InputError, PlanningError
+from datafarm.planning.feasibility import derivative_grid
+from datafarm.planning.timing import TimedTrajectory
 from datafarm.robot.limits import LIMITS, JointLimits
 
 F_HZ = 15.0
@@ -134,7 +139,9 @@ class RetimeConfig:
     velocity_scale: float = 1.0
     acceleration_scale: float = 1.0
     lambda_limit: float = 100.0
-    limit_margin: float = 0.9
+    limit_margin: float = 0.85
+    check_dt: float = 0.002
+    accept_ratio: float = 0.95
     fallback_growth: float = 1.05
     max_fallback_steps: int = 60
     fs: float = F_HZ
@@ -151,6 +158,11 @@ class RetimeConfig:
         for name in ("lr_theta", "lr_tau", "nominal_speed", "fs"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"RetimeConfig.{name} must be positive, got {getattr(self, name)}")
+        if not 0.0 < self.check_dt <= self.control_dt or not 0.0 < self.accept_ratio <= 1.0:
+            raise ConfigError(
+                f"RetimeConfig needs 0 < check_dt <= control_dt and accept_ratio in (0, 1], got "
+                f"{self.check_dt}, {self.accept_ratio}"
+            )
         if not self.lambda_limit >= 0 or not 0.0 < self.limit_margin <= 1.0:
             raise ConfigError(
                 f"RetimeConfig needs lambda_limit >= 0 and limit_margin in (0, 1], got "
@@ -473,11 +485,32 @@ def retiming_objective(
 # ---------------------------------------------------------------- optimisation
 
 
+# The second derivatives M of an interpolating cubic spline through uniform samples solve
+# (M[i-1] + 4 M[i] + M[i+1]) / 6 = (second difference / h^2)[i] inside; the inverse of that
+# Toeplitz system is a convolution with sqrt(3) (sqrt(3) - 2)^|k|, which falls by 3.7x per
+# sample, so 9 taps give the spline's knot accelerations (its peaks: M is linear between
+# knots) from the finite-difference ones to 0.1 %.
+_SPLINE_TAPS = 4
+_SPLINE_KERNEL = tuple(math.sqrt(3.0) * (math.sqrt(3.0) - 2.0) ** abs(k) for k in range(-4, 5))
+
+
+def spline_accelerations(a: Tensor, valid: Tensor) -> Tensor:
+    """Knot accelerations of the cubic spline through uniform samples from their second
+    differences a (B, K, 7) (K = N - 2, valid (B, K) bool): the convolution above, ends and
+    padding treated as zero. Returns (B, K, 7)."""
+    B, K, J = a.shape
+    x = (a * valid[..., None]).permute(0, 2, 1).reshape(B * J, 1, K)
+    w = torch.tensor(_SPLINE_KERNEL, dtype=a.dtype, device=a.device).view(1, 1, -1)
+    y = torch.nn.functional.conv1d(x, w, padding=_SPLINE_TAPS)  # symmetric kernel: no flip needed
+    return y.view(B, J, K).permute(0, 2, 1) * valid[..., None]
+
+
 def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig) -> Tensor:
-    """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, with r_k the peak
-    ratio over joints of |v| / v_max and of |a| / a_max by finite differences at control_dt
-    (what `check_candidates` tests): theta (B, M), tau (B,) -> (B,). Differentiable in theta
-    and tau (the number of samples, floor(tau / dt) + 1, is not)."""
+    """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, r_k being the peak
+    ratio over joints of |v| / v_max (finite differences at control_dt) and of |a| / a_max of
+    the executor's cubic spline through the samples (`spline_accelerations`; what
+    `check_candidates` measures, up to the spline's end conditions): theta (B, M), tau (B,) ->
+    (B,). Differentiable in theta and tau (the number of samples, floor(tau / dt) + 1, is not)."""
     dt = config.control_dt
     n = torch.floor(tau.detach() / dt + TIME_TOL).to(torch.int64) + 1  # (B,)
     k = torch.arange(int(n.max()), dtype=tau.dtype, device=tau.device)
@@ -487,11 +520,11 @@ def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: Retim
     v_max = torch.tensor(limits.v_max, dtype=q.dtype, device=q.device)
     a_max = torch.tensor(limits.a_max, dtype=q.dtype, device=q.device)
     v = (q[:, 1:] - q[:, :-1]) / dt  # (B, N - 1, 7)
-    a = (v[:, 1:] - v[:, :-1]) / dt  # (B, N - 2, 7)
     valid_a = k[None, :-2] < (n - 2)[:, None]  # padding's zero steps would fake a stop
+    a = spline_accelerations((v[:, 1:] - v[:, :-1]) / dt, valid_a)  # (B, N - 2, 7)
     margin = config.limit_margin
     over_v = torch.relu((v.abs() / v_max).amax(-1) - margin) ** 2
-    over_a = torch.relu((a.abs() / a_max).amax(-1) - margin) ** 2 * valid_a
+    over_a = torch.relu((a.abs() / a_max).amax(-1) - margin) ** 2
     return over_v.sum(-1) + over_a.sum(-1)
 
 
@@ -587,22 +620,47 @@ class CandidateCheck(NamedTuple):
     c_traj: Tensor
     v_start: Tensor
     v_end: Tensor
+    accept: float = 1.0
 
     @property
     def feasible(self) -> Tensor:
-        return (self.v_ratio <= 1.0) & (self.a_ratio <= 1.0) & torch.isfinite(self.c_traj)
+        ok = (self.v_ratio <= self.accept) & (self.a_ratio <= self.accept)
+        return ok & torch.isfinite(self.c_traj)
+
+
+def executed_limit_ratios(
+    q: Tensor, n: Tensor, dt: float, limits: JointLimits, check_dt: float
+) -> tuple[Tensor, Tensor]:
+    """Peak |v| / v_max and |a| / a_max (B,) of rows of control samples q (B, N, 7) (n (B,)
+    valid, spaced dt) as the executor runs them: the planner checker's cubic spline through the
+    samples and finite differences on its uniform grid of spacing <= check_dt
+    (`datafarm.planning.feasibility.derivative_grid`)."""
+    q_np, n_np = q.detach().cpu().double().numpy(), n.cpu().numpy()
+    v_out, a_out = np.zeros(len(q_np)), np.zeros(len(q_np))
+    for b, (rows, k) in enumerate(zip(q_np, n_np, strict=True)):
+        traj = TimedTrajectory(np.arange(k) * dt, rows[:k])
+        _, qs, h = derivative_grid(traj, check_dt, "cubic")
+        v = np.diff(qs, axis=0) / h
+        a = np.diff(v, axis=0) / h
+        v_out[b] = (np.abs(v) / limits.v_max).max() if len(v) else 0.0
+        a_out[b] = (np.abs(a) / limits.a_max).max() if len(a) else 0.0
+    return torch.from_numpy(v_out).to(q.dtype), torch.from_numpy(a_out).to(q.dtype)
 
 
 @torch.no_grad()
 def check_candidates(
     theta: Tensor, tau: Tensor, path: ArcLengthPath, model: CostModel, config: RetimeConfig, v_grip: float
 ) -> CandidateCheck:
-    """Round each candidate's tau up to control steps, check limits at control_dt, score c_traj at 15 Hz."""
+    """Round each candidate's tau up to control steps, check its limits as executed
+    (`executed_limit_ratios`), score c_traj at 15 Hz."""
     tau_r = round_up_duration(tau, config.control_dt)
     _, q, n = control_samples(theta, tau_r, path, config.control_dt)
-    v_ratio, a_ratio = limit_ratios(q, n, config.control_dt, _scaled_limits(config))
+    v_ratio, a_ratio = executed_limit_ratios(q, n, config.control_dt, _scaled_limits(config), config.check_dt)
     terms = retiming_objective(theta, tau_r, path, model, config.lambda_boundary, v_grip, config.fs)
-    return CandidateCheck(tau_r, v_ratio, a_ratio, terms.c_traj, terms.v_start, terms.v_end)
+    return CandidateCheck(
+        tau_r, v_ratio.to(tau.device), a_ratio.to(tau.device), terms.c_traj, terms.v_start, terms.v_end,
+        config.accept_ratio,
+    )  # fmt: skip
 
 
 def _scaled_limits(config: RetimeConfig) -> JointLimits:
@@ -628,7 +686,8 @@ def slow_down_until_feasible(
         check = check_candidates(theta, tau, path, model, config, v_grip)
         if bool(check.feasible.all()):
             return check
-        factor = torch.maximum(check.v_ratio, check.a_ratio.sqrt()).clamp_min(1.0)
+        over = torch.maximum(check.v_ratio, check.a_ratio.sqrt()) / config.accept_ratio
+        factor = over.clamp_min(1.0)
         tau = check.tau * factor * config.fallback_growth
     raise PlanningError(
         f"retime: no duration up to {float(tau[0]):.1f} s satisfies the velocity/acceleration limits"
@@ -746,7 +805,9 @@ class Choice(NamedTuple):
 
 
 def _row(check: CandidateCheck, r: int) -> CandidateCheck:
-    return CandidateCheck(*(x[r : r + 1] for x in check))
+    c, k = check, slice(r, r + 1)
+    rows = (c.tau[k], c.v_ratio[k], c.a_ratio[k], c.c_traj[k], c.v_start[k], c.v_end[k])
+    return CandidateCheck(*rows, accept=c.accept)
 
 
 def choose_candidate(
