@@ -5,7 +5,7 @@ the built-in corpus (`demo_bundle`, conftest). The checks are the issue's "done 
 small run: endpoint choice by c_conf (the chosen endpoint is the lowest-c_conf candidate, and
 the share above the reference's p99 is not higher than raw's), lower c_traj for aligned strokes
 than for raw ones, every executed segment feasible, a datafarm success wherever raw succeeds,
-and (a strict xfail, a known gap) retimed strokes ending near v_grip.
+and retimed strokes ending near v_grip at gripper events.
 """
 
 from __future__ import annotations
@@ -78,12 +78,6 @@ def test_aligned_strokes_score_lower_c_traj_than_raw(runs: dict) -> None:
     assert c_aligned < c_raw
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known gap (issue 5): most retiming candidates break the acceleration limit at the control "
-    "step or in the fine check, so strokes fall back to a uniform slow-down or keep their raw timing "
-    "and end at ~0.002-0.05 rad/s instead of v_grip; strict, so a fix shows up as XPASS",
-)
 def test_retimed_strokes_end_near_v_grip(runs: dict) -> None:
     (aligned,) = _records(runs["datafarm"].root)
     retimed = [s for s in aligned["strokes"] if s.get("retimed")]
