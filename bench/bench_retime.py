@@ -14,7 +14,10 @@ c_traj before retiming.
    (all threads). The float32 encoder's results depend slightly on the batch size, so batched
    and one-at-a-time durations can differ by a control step or so; the tests check equality
    in float64.
-2. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
+2. The same batched run without the limit penalty (`RetimeConfig.lambda_limit = 0`, the
+   paper's objective alone): rejected candidates, fallback strokes, boundary speeds and c_traj
+   against the penalised run's, and the penalty's time cost as a ratio.
+3. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
    both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, their
    peak limit ratios at the control timestep, and its compute time per segment against ours.
 
@@ -192,6 +195,14 @@ def run(quick: bool = False, model_path: str | None = None, threads: int = THREA
             ),
             **summary(batched),
         }
+        # The limit penalty (not the paper's) against the paper's objective alone, same run.
+        plain_cfg = replace(cfg, lambda_limit=0.0)
+        unpenalised, t_plain, _ = timed_retime(paths, model, plain_cfg, times, batched=True)
+        plain = summary(unpenalised)
+        for key in ("rejected_candidates_share", "fallback_strokes", "boundary_speed_median"):
+            figures[f"without_limit_penalty_{key}"] = plain[key]
+        figures["without_limit_penalty_c_traj_retimed_median"] = plain["c_traj_retimed_median"]
+        figures["with_over_without_limit_penalty_time"] = t_batched / t_plain
         figures.update(compare_toppra(model, paths, batched, cfg.control_dt))
         figures["ours_over_toppra_compute_time"] = (
             figures["s_per_segment_batched"] / figures["toppra_s_per_segment"]
