@@ -25,6 +25,7 @@ from datafarm.align.retime import (
     group_rows,
     group_width,
     initial_durations,
+    junction_speeds,
     limit_penalty,
     optimise_timing,
     pchip_eval,
@@ -449,6 +450,34 @@ def test_limit_penalty_keeps_fast_candidates_within_the_limits(
         theta, tau = optimise_timing(batch, tau0, cost, cfg, 0.07)
         feasible[lam] = float(check_candidates(theta, tau, batch, cost, cfg, 0.07).feasible.double().mean())
     assert feasible[100.0] >= 0.75 and feasible[0.0] <= 0.25, feasible
+
+
+def test_junction_speeds_are_interval_speeds_and_get_the_boundary_penalty() -> None:
+    """A stroke of two planner segments: the junction speed is the mean speed of the timing
+    interval holding the junction, and the objective adds lambda (v_j - v_grip)^2 for it."""
+    rng = np.random.default_rng(11)
+    a = smooth_stroke(rng, 40)
+    b = a[-1] + np.linspace(0.0, 1.0, 80)[:, None] * rng.normal(0.0, 0.05, 7)  # a straight piece
+    stroke = np.concatenate([a, b[1:]])
+    k = len(a) - 1  # the junction waypoint
+    path = arc_length_path([stroke, stroke], junctions=[[k], []])
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(stroke, axis=0), axis=1))])
+    assert float(path.junctions[0, 0]) == pytest.approx(arc[k] / arc[-1])
+    assert bool(torch.isnan(path.junctions[1, 0]))  # the second row has no junction
+    theta = torch.tensor(rng.normal(0.0, 0.5, (1, 64))).repeat(2, 1)
+    tau = torch.tensor([3.0, 3.0], dtype=torch.float64)
+    m = int(np.floor(float(path.junctions[0, 0]) * 64))
+    expected = float(path.length[0]) / 64 / float(tau[0] * time_fractions(theta)[0, m])
+    v_j = junction_speeds(theta, tau, path)
+    assert float(v_j[0, 0]) == pytest.approx(expected, rel=1e-12) and bool(torch.isnan(v_j[1, 0]))
+    cost = _random_cost(4, torch.float64)
+    terms = retiming_objective(theta, tau, path, cost, 50.0, 0.07)
+    ends = (terms.v_start - 0.07) ** 2 + (terms.v_end - 0.07) ** 2
+    extra = terms.total - terms.c_traj - 50.0 * ends
+    assert float(extra[0]) == pytest.approx(50.0 * (expected - 0.07) ** 2, rel=1e-9)
+    assert float(extra[1]) == pytest.approx(0.0, abs=1e-9)
+    with pytest.raises(InputError, match="junction indices"):
+        arc_length_path([stroke], junctions=[[0]])
 
 
 def test_batched_strokes_equal_one_at_a_time() -> None:

@@ -267,17 +267,22 @@ class ArcLengthPath:
 
     q: (B, n, 7) waypoints, rows padded by repeating their last waypoint; s: (B, n) normalised
     arc length of each waypoint (0 .. 1, padded with 1); n: (B,) int64 valid waypoints (>= 2);
-    length: (B,) total joint-space length L (rad), so ||gamma_b'(s)|| = L_b.
+    length: (B,) total joint-space length L (rad), so ||gamma_b'(s)|| = L_b; junctions: (B, J)
+    normalised arc length of the junctions between the planner segments a stroke joins (NaN
+    where a row has fewer; J may be 0).
     """
 
     q: Tensor
     s: Tensor
     n: Tensor
     length: Tensor
+    junctions: Tensor
 
     def rows(self, index: Tensor) -> ArcLengthPath:
         """The paths of rows `index` (R,) -> a path of R rows."""
-        return ArcLengthPath(self.q[index], self.s[index], self.n[index], self.length[index])
+        return ArcLengthPath(
+            self.q[index], self.s[index], self.n[index], self.length[index], self.junctions[index]
+        )
 
     def __call__(self, s: Tensor) -> Tensor:
         """gamma(s) for s (B, N) in [0, 1] -> (B, N, 7); linear in s between waypoints."""
@@ -311,12 +316,36 @@ def _clean_stroke(index: int, q: np.ndarray) -> np.ndarray:
     return out
 
 
+def junction_fractions(q: np.ndarray, junctions: Sequence[int]) -> np.ndarray:
+    """Normalised arc length (J,) of waypoint indices `junctions` of a stroke q (n, 7)."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(q, axis=0), axis=1))])
+    k = np.asarray(junctions, dtype=np.int64)
+    if k.size and (k.min() <= 0 or k.max() >= len(q) - 1):
+        raise InputError(f"junction indices must lie inside the stroke (0, {len(q) - 1}), got {list(k)}")
+    return arc[k] / arc[-1]
+
+
 def arc_length_path(
-    strokes: Sequence[np.ndarray], dtype: torch.dtype = torch.float64, device: torch.device | None = None
+    strokes: Sequence[np.ndarray],
+    dtype: torch.dtype = torch.float64,
+    device: torch.device | None = None,
+    junctions: Sequence[Sequence[int]] | None = None,
 ) -> ArcLengthPath:
-    """Arc-length polylines of strokes, each (n_i, 7) waypoints -> `ArcLengthPath` of len(strokes) rows."""
+    """Arc-length polylines of strokes, each (n_i, 7) waypoints -> `ArcLengthPath` of len(strokes)
+    rows. junctions: per stroke, the waypoint indices where one planner segment ends and the next
+    begins (none by default)."""
     if len(strokes) == 0:
         raise InputError("retime needs at least one stroke")
+    if junctions is not None and len(junctions) != len(strokes):
+        raise InputError(f"got junctions for {len(junctions)} strokes, expected {len(strokes)}")
+    fracs = [
+        junction_fractions(np.asarray(q, dtype=np.float64), junctions[i] if junctions else [])
+        for i, q in enumerate(strokes)
+    ]
+    J = max((len(f) for f in fracs), default=0)
+    junction_s = np.full((len(strokes), J), np.nan)
+    for i, f in enumerate(fracs):
+        junction_s[i, : len(f)] = f
     clean = [_clean_stroke(i, q) for i, q in enumerate(strokes)]
     n_max = max(len(q) for q in clean)
     q_pad = np.stack([np.concatenate([q, np.repeat(q[-1:], n_max - len(q), axis=0)]) for q in clean])
@@ -331,7 +360,7 @@ def arc_length_path(
         return torch.as_tensor(a, dtype=dt, device=device)
 
     n = tensor(np.array([len(q) for q in clean]), torch.int64)
-    return ArcLengthPath(tensor(q_pad), tensor(s), n, tensor(length))
+    return ArcLengthPath(tensor(q_pad), tensor(s), n, tensor(length), tensor(junction_s))
 
 
 def split_strokes(q: np.ndarray, events: Sequence[int]) -> list[np.ndarray]:
@@ -464,11 +493,14 @@ def retiming_objective(
     v_grip: float = DEFAULT_V_GRIP,
     fs: float = F_HZ,
 ) -> ObjectiveTerms:
-    """c_traj(xi_{theta, tau}) + lambda_boundary ((v_start - v_grip)^2 + (v_end - v_grip)^2).
+    """c_traj(xi_{theta, tau}) + lambda_boundary ((v_start - v_grip)^2 + (v_end - v_grip)^2
+    + sum_j (v_j - v_grip)^2).
 
     theta: (B, M); tau: (B,) seconds (> 2 / fs); path: B rows. xi samples gamma(s(t)) at
     `frame_times`; v_start / v_end are the joint-space speeds averaged over the first / last
-    1 / fs seconds. Differentiable with respect to theta and tau.
+    1 / fs seconds; v_j those at the junctions of the planner segments the stroke joins
+    (`junction_speeds`: the paper retimes each segment with the boundary penalty at both of its
+    ends). Differentiable with respect to theta and tau.
     """
     t = frame_times(tau, fs)  # (B, N)
     # The start of the last frame interval moves with tau (a differentiated sample time).
@@ -479,7 +511,19 @@ def retiming_objective(
     v_start = path.length * fs * s[:, 1]
     v_end = path.length * fs * (1.0 - s[:, -1])
     boundary = (v_start - v_grip) ** 2 + (v_end - v_grip) ** 2
+    if path.junctions.shape[1]:
+        boundary = boundary + ((junction_speeds(theta, tau, path) - v_grip) ** 2).nansum(-1)
     return ObjectiveTerms(c + lambda_boundary * boundary, c, v_start, v_end)
+
+
+def junction_speeds(theta: Tensor, tau: Tensor, path: ArcLengthPath) -> Tensor:
+    """Joint-space speed (B, J) at each junction of a stroke's planner segments: the mean speed
+    L / (M tau alpha_m) of the timing interval m holding it (NaN where a row has no junction)."""
+    M = theta.shape[-1]
+    m = torch.nan_to_num(path.junctions * M, nan=0.0).floor().clamp(0, M - 1).to(torch.int64)
+    alpha = torch.gather(time_fractions(theta), 1, m)  # (B, J)
+    v = path.length[:, None] / (M * tau[:, None] * alpha)
+    return torch.where(torch.isnan(path.junctions), torch.nan, v)
 
 
 # ---------------------------------------------------------------- optimisation
@@ -854,19 +898,21 @@ def retime(
     config: RetimeConfig | None = None,
     times: Sequence[np.ndarray | None] | None = None,
     device: torch.device | str | None = None,
+    junctions: Sequence[Sequence[int]] | None = None,
 ) -> list[RetimedStroke]:
     """Retime the strokes of a plan (each (n_i, 7) waypoints, gripper event to gripper event).
 
     model: the cost (`CostModel`); times: optional original times (n_i,) per stroke, used only
-    for ``record.c_traj_before``; device: where to compute (default: the model's). All strokes
-    and candidates are optimised as one batch. Returns one `RetimedStroke` per stroke, each
-    within the velocity and acceleration limits at ``config.control_dt``.
+    for ``record.c_traj_before``; device: where to compute (default: the model's); junctions:
+    per stroke, the waypoint indices where the planner segments it joins meet (their speeds get
+    the boundary penalty too). All strokes and candidates are optimised as one batch. Returns
+    one `RetimedStroke` per stroke, each within the velocity and acceleration limits as executed.
     """
     cfg = config or RetimeConfig()
     start = time.perf_counter()
     dev = torch.device(device) if device is not None else _model_device(model)
     v_grip = resolve_v_grip(model, cfg)
-    path = arc_length_path(strokes, torch.float64, dev)
+    path = arc_length_path(strokes, torch.float64, dev, junctions)
     S = len(strokes)
     batch = path.rows(torch.arange(S, device=dev).repeat_interleave(cfg.n_candidates))  # row = stroke * C + c
     before = c_traj_before(strokes, times, path, model, cfg)

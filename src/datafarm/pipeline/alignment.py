@@ -112,10 +112,10 @@ def make_retimer(model: ReferenceModel, config: RetimeConfig, clock: OperatorClo
     """`Retimer` from `datafarm.align.retime.retime` (all strokes of a plan in one batch)."""
 
     def retimer(
-        paths: list[np.ndarray], times: list[np.ndarray]
+        paths: list[np.ndarray], times: list[np.ndarray], junctions: list[list[int]]
     ) -> list[tuple[np.ndarray, np.ndarray, dict]]:
         t0 = time.perf_counter()
-        out = retime(paths, model, config, times=times)
+        out = retime(paths, model, config, times=times, junctions=junctions)
         clock.seconds["retime"] += time.perf_counter() - t0
         return [(r.t, r.q, r.record.to_dict()) for r in out]
 

@@ -106,7 +106,11 @@ STAGES = ("skeleton", "placement", "grasp_ik", "motion", "timing_check", "retime
 
 # retimer(paths, times) -> [(t (K,), q (K, 7), record)]: one timed trajectory per stroke (a path
 # (n_i, 7) from one gripper event to the next, with its raw times (n_i,)), at the control rate.
-Retimer = Callable[[list[np.ndarray], list[np.ndarray]], list[tuple[np.ndarray, np.ndarray, dict]]]
+# retimer(paths, times, junctions) -> per stroke (t, q, record); junctions: per stroke, the
+# waypoint indices where its planner segments meet.
+Retimer = Callable[
+    [list[np.ndarray], list[np.ndarray], list[list[int]]], list[tuple[np.ndarray, np.ndarray, dict]]
+]
 
 
 @dataclass(frozen=True)
@@ -619,7 +623,9 @@ def retime_strokes(
     """Retime every stroke of a planned task and check each retimed segment like any other.
 
     The stroke's path is its segments' raw-timed samples joined, its corners at the junctions
-    rounded (`blend_corners`: the raw plan stops there, a retimed stroke does not); the retimed
+    rounded (`blend_corners`: the raw plan stops there, a retimed stroke does not); the junction
+    indices go to the retimer too (the paper retimes each segment with the boundary-speed
+    penalty at both of its ends, so a stroke's junctions get it as well); the retimed
     stroke is split back into its segments where it passes their junctions, and each piece is
     checked with its own segment's spec (limits, scene, sphere set, held object). A stroke whose
     retimed version fails a check keeps its raw timing (recorded with the violation).
@@ -629,14 +635,15 @@ def retime_strokes(
     groups = stroke_groups(steps)
     arm = [i for i, step in enumerate(steps) if isinstance(step, ArmSegment)]
     record_of = {i: k for k, i in enumerate(arm)}  # step index -> index into records (same order)
-    paths, times = [], []
+    paths, times, junctions = [], [], []
     for g in groups:
         segs = _arm_steps(steps, g)
         q, t = join_segments([s.q for s in segs], [s.t for s in segs])
-        junctions = list(np.cumsum([len(s.q) - 1 for s in segs[:-1]]))
-        paths.append(blend_corners(q, [int(j) for j in junctions], cfg.corner_radius))
+        at = [int(j) for j in np.cumsum([len(s.q) - 1 for s in segs[:-1]])]
+        paths.append(blend_corners(q, at, cfg.corner_radius))
         times.append(t)
-    timed = retimer(paths, times)
+        junctions.append(at)
+    timed = retimer(paths, times, junctions)
     clock.add("retime", t0)
     out: list[StrokeRecord] = []
     for g, (t_new, q_new, rec) in zip(groups, timed, strict=True):
