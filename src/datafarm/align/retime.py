@@ -31,7 +31,12 @@ the end tau, and the boundary speeds are the joint-space speed v(t) = ||gamma'(s
 averaged over the first and the last 15 Hz frame interval:
 v_start = 15 L s(1/15), v_end = 15 L (1 - s(tau - 1/15)). That is what a speed measured from
 15 Hz frames next to a gripper event sees (how v_grip = 0.07 rad/s was measured on the
-reference).
+reference). A stroke that joins several planner segments (a transit and the approach after it)
+also gets lambda_boundary (v_j - v_grip)^2 at each junction j, v_j the mean speed of the timing
+interval holding it (`junction_speeds`): the paper retimes every segment with the penalty at
+both of its ends. Without it the short approach at the end of a stroke was crossed at transit
+speed and braked only in the last frame; on plate seed 0 the plush under the palm was then
+squashed with 52 N at the grasp (over the executor's 40 N) against 31 N with it (raw: 30 N).
 
 **Limit penalty** (not in the paper, which only rejects candidates after optimisation):
 lambda_limit sum_k relu(r_k - margin)^2 is added to the optimised objective, r_k being the peak
@@ -633,26 +638,6 @@ def control_samples(
     k = torch.arange(int(n.max()), dtype=tau.dtype, device=tau.device)
     t = torch.minimum(k[None, :] * dt, tau[:, None])  # (B, N)
     return t, path(time_scaling(theta, tau, t)), n
-
-
-def limit_ratios(q: Tensor, n: Tensor, dt: float, limits: JointLimits) -> tuple[Tensor, Tensor]:
-    """Max over valid samples and joints of |v| / v_max and |a| / a_max (finite differences at dt).
-
-    q: (B, N, 7) uniform samples, n: (B,) valid samples per row. Returns two (B,) tensors.
-    """
-    v_max = torch.tensor(limits.v_max, dtype=q.dtype, device=q.device)
-    a_max = torch.tensor(limits.a_max, dtype=q.dtype, device=q.device)
-    k = torch.arange(q.shape[1], device=q.device)[None, :]  # (1, N)
-    v = (q[:, 1:] - q[:, :-1]) / dt  # (B, N - 1, 7)
-    a = (v[:, 1:] - v[:, :-1]) / dt  # (B, N - 2, 7)
-    v_ratio = _amax0((v.abs() / v_max).amax(-1) * (k[:, :-1] < (n - 1)[:, None]))
-    a_ratio = _amax0((a.abs() / a_max).amax(-1) * (k[:, :-2] < (n - 2)[:, None]))
-    return v_ratio, a_ratio
-
-
-def _amax0(x: Tensor) -> Tensor:
-    """Max over the last axis of non-negative x (B, K), 0 where K = 0."""
-    return x.amax(-1) if x.shape[-1] else torch.zeros(x.shape[:-1], dtype=x.dtype, device=x.device)
 
 
 class CandidateCheck(NamedTuple):
