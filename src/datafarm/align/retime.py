@@ -343,6 +343,8 @@ def arc_length_path(
         raise InputError("retime needs at least one stroke")
     if junctions is not None and len(junctions) != len(strokes):
         raise InputError(f"got junctions for {len(junctions)} strokes, expected {len(strokes)}")
+    clean = [_clean_stroke(i, q) for i, q in enumerate(strokes)]  # checks every stroke first
+    # Indices refer to the strokes as given; arc fractions do not change when duplicates go.
     fracs = [
         junction_fractions(np.asarray(q, dtype=np.float64), junctions[i] if junctions else [])
         for i, q in enumerate(strokes)
@@ -351,7 +353,6 @@ def arc_length_path(
     junction_s = np.full((len(strokes), J), np.nan)
     for i, f in enumerate(fracs):
         junction_s[i, : len(f)] = f
-    clean = [_clean_stroke(i, q) for i, q in enumerate(strokes)]
     n_max = max(len(q) for q in clean)
     q_pad = np.stack([np.concatenate([q, np.repeat(q[-1:], n_max - len(q), axis=0)]) for q in clean])
     step = np.linalg.norm(np.diff(q_pad, axis=1), axis=2)  # (S, n - 1); 0 on padding
@@ -540,7 +541,9 @@ def junction_speeds(theta: Tensor, tau: Tensor, path: ArcLengthPath) -> Tensor:
 # sample, so 9 taps give the spline's knot accelerations (its peaks: M is linear between
 # knots) from the finite-difference ones to 0.1 %.
 _SPLINE_TAPS = 4
-_SPLINE_KERNEL = tuple(math.sqrt(3.0) * (math.sqrt(3.0) - 2.0) ** abs(k) for k in range(-4, 5))
+_SPLINE_KERNEL = tuple(
+    math.sqrt(3.0) * (math.sqrt(3.0) - 2.0) ** abs(k) for k in range(-_SPLINE_TAPS, _SPLINE_TAPS + 1)
+)
 
 
 def spline_accelerations(a: Tensor, valid: Tensor) -> Tensor:

@@ -411,9 +411,14 @@ def _pair_gaps(p_world: Tensor, b: _Batch, piles_too: bool = False) -> Tensor:
     gap = dist - b.disc_r[ia, :, None] - b.disc_r[ib, None, :]
     real = b.disc_pad[ia, :, None] & b.disc_pad[ib, None, :]  # (Q, D, D)
     if not piles_too:
-        piled = (b.pile_id[ia] == b.pile_id[ib]) & (b.pile_id[ia] >= 0)  # (Q,)
-        real = real & ~piled[:, None, None]
+        real = real & ~_piled_pairs(b)[:, None, None]
     return torch.where(real, gap, torch.inf)
+
+
+def _piled_pairs(b: _Batch) -> Tensor:
+    """(Q,) True for the placed pairs in the same deep container (a pile)."""
+    ia, ib = b.pairs[:, 0], b.pairs[:, 1]
+    return (b.pile_id[ia] == b.pile_id[ib]) & (b.pile_id[ia] >= 0)
 
 
 def _obstacle_gaps(p_world: Tensor, b: _Batch) -> Tensor:
@@ -470,7 +475,8 @@ def spread_score(params: Tensor, b: _Batch, cfg: PlacementConfig) -> Tensor:
     over the bowl's rim).
     """
     p_world = _world(params, b)
-    pair = torch.minimum(_pair_gaps(p_world, b) - cfg.clearance, _pair_gaps(p_world, b, piles_too=True))
+    clearance = torch.where(_piled_pairs(b), 0.0, cfg.clearance)[None, :, None, None]  # (1, Q, 1, 1)
+    pair = _pair_gaps(p_world, b, piles_too=True) - clearance
     slack = pair.flatten(1).amin(-1) if pair[0].numel() else params.new_full((params.shape[0],), torch.inf)
     obs = _obstacle_gaps(p_world, b)
     if obs[0].numel():
