@@ -549,23 +549,30 @@ _SPLINE_KERNEL = tuple(
 def spline_accelerations(a: Tensor, valid: Tensor) -> Tensor:
     """Knot accelerations of the cubic spline through uniform samples from their second
     differences a (B, K, 7) (K = N - 2, valid (B, K) bool): the convolution above, ends and
-    padding treated as zero. Returns (B, K, 7)."""
-    B, K, J = a.shape
-    x = (a * valid[..., None]).permute(0, 2, 1).reshape(B * J, 1, K)
-    w = torch.tensor(_SPLINE_KERNEL, dtype=a.dtype, device=a.device).view(1, 1, -1)
-    y = torch.nn.functional.conv1d(x, w, padding=_SPLINE_TAPS)  # symmetric kernel: no flip needed
-    return y.view(B, J, K).permute(0, 2, 1) * valid[..., None]
+    padding treated as zero. Returns (B, K, 7).
+
+    Written as a weighted sum of 9 shifted copies: torch's conv1d on a single channel of
+    B x 7 long rows is several times slower on the CPU, forward and backward.
+    """
+    K = a.shape[1]
+    x = torch.nn.functional.pad(a * valid[..., None], (0, 0, _SPLINE_TAPS, _SPLINE_TAPS))  # (B, K + 8, 7)
+    y = torch.zeros_like(a)
+    for k, w in enumerate(_SPLINE_KERNEL):
+        y = y + w * x[:, k : k + K]
+    return y * valid[..., None]
 
 
-def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig) -> Tensor:
-    """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, r_k being the peak
-    ratio over joints of |v| / v_max (finite differences at control_dt) and of |a| / a_max of
-    the executor's cubic spline through the samples (`spline_accelerations`; what
-    `check_candidates` measures, up to the spline's end conditions): theta (B, M), tau (B,) ->
-    (B,). Differentiable in theta and tau (the number of samples, floor(tau / dt) + 1, is not)."""
+# A limit-penalty call costs about as much as this many extra padded control samples per row.
+PENALTY_OVERHEAD_SAMPLES = 2000
+
+
+def _limit_penalty_rows(
+    theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig, width: int
+) -> Tensor:
+    """`limit_penalty` of rows that have at most `width` control samples each: (B,)."""
     dt = config.control_dt
     n = torch.floor(tau.detach() / dt + TIME_TOL).to(torch.int64) + 1  # (B,)
-    k = torch.arange(int(n.max()), dtype=tau.dtype, device=tau.device)
+    k = torch.arange(width, dtype=tau.dtype, device=tau.device)
     t = torch.minimum(k[None, :] * dt, tau[:, None])  # (B, N); padding repeats tau (zero steps)
     q = path(time_scaling(theta, tau, t))  # (B, N, 7)
     limits = _scaled_limits(config)
@@ -578,6 +585,27 @@ def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: Retim
     over_v = torch.relu((v.abs() / v_max).amax(-1) - margin) ** 2
     over_a = torch.relu((a.abs() / a_max).amax(-1) - margin) ** 2
     return over_v.sum(-1) + over_a.sum(-1)
+
+
+def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig) -> Tensor:
+    """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, r_k being the peak
+    ratio over joints of |v| / v_max (finite differences at control_dt) and of |a| / a_max of
+    the executor's cubic spline through the samples (`spline_accelerations`; what
+    `check_candidates` measures, up to the spline's end conditions): theta (B, M), tau (B,) ->
+    (B,). Differentiable in theta and tau (the number of samples, floor(tau / dt) + 1, is not).
+
+    Rows are evaluated in groups of similar sample count (`frame_groups`), so that the short
+    strokes of a batch are not padded to the longest one.
+    """
+    n = torch.floor(tau.detach() / config.control_dt + TIME_TOL).to(torch.int64) + 1  # (B,)
+    groups = frame_groups(n.cpu().numpy(), PENALTY_OVERHEAD_SAMPLES)
+    parts = []
+    for g in groups:
+        index = torch.as_tensor(g.rows, device=tau.device)
+        width = int(n[index].max())
+        parts.append(_limit_penalty_rows(theta[index], tau[index], path.rows(index), config, width))
+    order = torch.as_tensor(np.concatenate([g.rows for g in groups]), device=tau.device)
+    return torch.cat(parts)[torch.argsort(order)]
 
 
 def initial_durations(length: Tensor, config: RetimeConfig) -> Tensor:
