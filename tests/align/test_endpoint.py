@@ -3,6 +3,7 @@ discarding of non-finite costs, the fallback to the baseline, the record, and th
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -13,16 +14,30 @@ from torch import Tensor
 from datafarm.align.endpoint import (
     NONFINITE_COST,
     EndpointRecord,
+    RefineConfig,
     endpoint_cost,
+    endpoint_refiner,
+    refine_candidates,
     select_endpoint,
     select_endpoint_recorded,
 )
 from datafarm.errors import InputError
-from datafarm.planning.endpoints import ik_candidates, raw_choice
-from datafarm.planning.tamp import make_chooser
+from datafarm.planning.endpoints import ik_candidates, raw_choice, twin_pose
+from datafarm.planning.grasps import grasps_for
+from datafarm.planning.symbolic import pose_matrix
+from datafarm.planning.tamp import (
+    PlannerConfig,
+    _Clock,
+    grasp_order,
+    make_chooser,
+    ordered_grasps,
+    pick_place_configs,
+)
 from datafarm.reference.gmm import GaussianMixtureModel, GMMConfig, fit_gmm
 from datafarm.robot import HOME, fk
 from datafarm.robot.limits import LIMITS
+from datafarm.robot.spheres import robot_spheres
+from datafarm.sim.objects import CATALOG
 from tests.planning.test_endpoints import _grasp_poses
 
 HOME_T = torch.tensor(np.array(HOME), dtype=torch.float64)
@@ -212,3 +227,119 @@ def test_bad_models_raise(cands: tuple[Tensor, Tensor, Tensor]) -> None:
         select_endpoint(q, valid, WrongShape(), HOME_T, is_twin)
     with pytest.raises(InputError, match="candidates"):
         select_endpoint(q[:, :6], valid, WrongShape(), HOME_T, is_twin)
+
+
+# ---------------------------------------------------------------- sliding along the self-motion manifold
+
+
+def _candidate_poses(T: Tensor, is_twin: Tensor) -> Tensor:
+    """The pose (N, 4, 4) each candidate of pose T (4, 4) reaches: T, or its twin where is_twin."""
+    poses = T[None].expand(len(is_twin), 4, 4).clone()
+    poses[is_twin] = twin_pose(poses[is_twin])
+    return poses
+
+
+def test_refined_candidates_reach_their_poses_with_lower_c_conf(
+    gmm: GaussianMixtureModel, cands: tuple[Tensor, Tensor, Tensor]
+) -> None:
+    q, valid, is_twin = cands
+    poses = _candidate_poses(_grasp_poses()[0], is_twin)
+    cfg = RefineConfig()
+    moved = refine_candidates(q, poses, valid, gmm, cfg)
+    c0, c1 = gmm.c_conf(q), gmm.c_conf(moved)
+    assert bool((c1[valid] <= c0[valid]).all())
+    # Most candidates descend, by a lot: the IK spreads them over the self-motion manifold.
+    assert int((c1[valid] < c0[valid] - 1.0).sum()) >= int(valid.sum()) // 2
+    assert float(c1[valid].min()) < float(c0[valid].min())
+    T = fk(moved[valid])
+    assert float((T[:, :3, 3] - poses[valid][:, :3, 3]).norm(dim=-1).max()) <= cfg.pos_tol
+    assert float((T[:, :3, :3] - poses[valid][:, :3, :3]).abs().max()) < 2 * cfg.rot_tol
+    lo, hi = torch.tensor(LIMITS.q_min), torch.tensor(LIMITS.q_max)
+    # Inside the limits less the margin, or no closer to a limit than the IK's solution.
+    lo_ok = (moved >= lo + cfg.limit_margin - 1e-9) | (moved >= q - 1e-9)
+    hi_ok = (moved <= hi - cfg.limit_margin + 1e-9) | (moved <= q + 1e-9)
+    assert bool((lo_ok & hi_ok).all())
+    torch.testing.assert_close(moved[~valid], q[~valid], rtol=0, atol=0)  # invalid rows stay
+    torch.testing.assert_close(refine_candidates(q, poses, valid, gmm, RefineConfig(steps=0)), q)
+
+
+def test_select_endpoint_with_poses_chooses_among_refined_candidates(
+    gmm: GaussianMixtureModel, cands: tuple[Tensor, Tensor, Tensor]
+) -> None:
+    q, valid, is_twin = cands
+    poses = _candidate_poses(_grasp_poses()[0], is_twin)
+    out = select_endpoint_recorded(q, valid, gmm, HOME_T, is_twin, poses)
+    plain = select_endpoint(q, valid, gmm, HOME_T, is_twin)
+    assert out is not None and plain is not None
+    choice, record = out
+    moved = refine_candidates(q, poses, valid, gmm)
+    c = gmm.c_conf(moved)
+    assert choice.index == int(torch.argmin(torch.where(valid, c, torch.inf)))
+    torch.testing.assert_close(choice.q, moved[choice.index])
+    assert choice.unrefined is not None and torch.equal(choice.unrefined, q)
+    assert record.c_conf == pytest.approx(float(c[choice.index])) and record.c_conf < float(
+        plain.cost[plain.index]
+    )
+    raw = raw_choice(q, valid, HOME_T, is_twin)  # the baseline sees the candidates as the IK gave them
+    assert raw is not None and record.raw_index == raw.index
+    assert record.c_conf_raw == pytest.approx(float(gmm.c_conf(q)[raw.index]))
+
+
+def test_pick_place_configs_take_the_representative_cheapest_for_grasp_and_place_together(
+    gmm: GaussianMixtureModel,
+) -> None:
+    cfg = PlannerConfig()
+    grasps = grasps_for(CATALOG["brown_plush"], robot_spheres("open"), cfg.grasp)
+    g = next(i for i in grasp_order(grasps) if grasps.twin(i) is not None)
+    T_obj = pose_matrix((0.55, 0.15, 0.0), (math.cos(0.4), 0.0, 0.0, math.sin(0.4)))
+    T_place = pose_matrix((0.45, -0.25, 0.0), (math.cos(1.1), 0.0, 0.0, math.sin(1.1)))
+    choose = make_chooser(endpoint_cost(gmm), endpoint_refiner(gmm))
+    pp = pick_place_configs(T_obj, T_place, grasps, g, HOME_T, choose, cfg)
+    assert pp is not None
+    grasp, place = pp.choices["grasp"], pp.choices["place"]
+    assert grasp.unrefined is not None and place.unrefined is not None
+    assert pp.grasp_index == (int(grasps.twin_index[g]) if grasp.twin else g)
+    # Brute force: refine the same IK candidates, best grasp plus best place on each side.
+    T_og = grasps.T_obj_tcp[g].double()
+    Tg, Tp = torch.from_numpy(T_obj) @ T_og, torch.from_numpy(T_place) @ T_og
+    c = ik_candidates(torch.stack([Tg, Tp]))
+    poses = torch.stack([_candidate_poses(Tg, c.is_twin), _candidate_poses(Tp, c.is_twin)]).reshape(-1, 4, 4)
+    moved = refine_candidates(c.q.reshape(-1, 7), poses, c.valid.reshape(-1), gmm).reshape(c.q.shape)
+    cc = torch.where(c.valid, gmm.c_conf(moved), torch.inf)  # (2, N)
+    totals = {
+        twin: float(cc[0][c.is_twin == twin].min()) + float(cc[1][c.is_twin == twin].min())
+        for twin in (False, True)
+    }
+    chosen = float(grasp.cost[grasp.index]) + float(place.cost[place.index])
+    assert chosen == pytest.approx(totals[grasp.twin]) and chosen <= min(totals.values()) + 1e-9
+    # With the raw chooser only the given pose's side is ever taken.
+    raw = pick_place_configs(T_obj, T_place, grasps, g, HOME_T, make_chooser(None), cfg)
+    assert raw is not None and not raw.choices["grasp"].twin and raw.grasp_index == g
+    assert raw.choices["grasp"].unrefined is None
+
+
+def test_aligned_grasps_are_tried_in_order_of_their_endpoints_summed_c_conf(
+    gmm: GaussianMixtureModel,
+) -> None:
+    cfg = PlannerConfig()
+    grasps = grasps_for(CATALOG["brown_plush"], robot_spheres("open"), cfg.grasp)
+    T_obj = pose_matrix((0.55, 0.15, 0.0), (math.cos(0.4), 0.0, 0.0, math.sin(0.4)))
+    T_place = pose_matrix((0.45, -0.25, 0.0), (math.cos(1.1), 0.0, 0.0, math.sin(1.1)))
+    aligned = make_chooser(endpoint_cost(gmm), endpoint_refiner(gmm))
+    got = list(itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, aligned, cfg, _Clock()), 6))
+    totals = [sum(float(c.cost[c.index]) for c in pp.choices.values()) for pp in got]
+    head = got[: cfg.rank_grasps]
+    assert totals[: cfg.rank_grasps] == sorted(totals[: cfg.rank_grasps])
+    assert all(abs(float(grasps.tilt[pp.grasp_index])) < 1e-9 for pp in head)  # all top-down
+    order = grasp_order(grasps)
+
+    def primary(i: int) -> int:
+        twin = grasps.twin(i)
+        return i if twin is None else min(i, twin)
+
+    primaries = {primary(pp.grasp_index) for pp in head}
+    assert primaries == set(order[: cfg.rank_grasps])  # the first four of the fixed order, re-ranked
+    raw = list(
+        itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, make_chooser(None), cfg, _Clock()), 4)
+    )
+    assert [pp.grasp_index for pp in raw] == order[:4]

@@ -17,11 +17,13 @@ say how long each operator took.
 
 `alignment_record(plan, model, ...)` is what `datafarm generate` saves per written episode in
 `meta/alignment.jsonl`: for every endpoint the chosen IK candidate, the baseline's choice (nearest
-to the current configuration, no twin) and its rank under c_conf, whether the pi-twin was taken,
-and c_conf of every candidate; for every arm segment how it was planned and c_traj of its path
-before path optimisation (the straight line, raw-timed), after it (raw-timed) and as executed;
-for every stroke (gripper event to gripper event) c_traj as planned and as executed, the
-boundary speeds, its duration and the retimer's record; and the seconds spent in each operator.
+to the current configuration, no twin, among the candidates as the IK gave them) and its rank
+under c_conf, whether the pi-twin was taken, c_conf of every candidate (after the refinement
+along the self-motion manifold, and before it as `c_conf_unrefined`); for every arm segment how
+it was planned and c_traj of its path before path optimisation (the straight line, raw-timed),
+after it (raw-timed) and as executed; for every stroke (gripper event to gripper event) c_traj
+as planned and as executed, the boundary speeds, its duration and the retimer's record; and the
+seconds spent in each operator.
 In `raw` mode the model (when given) only fills in the costs.
 """
 
@@ -37,11 +39,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from datafarm.align.endpoint import endpoint_cost
+from datafarm.align.endpoint import RefineConfig, endpoint_cost, endpoint_refiner
 from datafarm.align.path import PathConfig, path_cost
 from datafarm.align.retime import RetimeConfig, retime
 from datafarm.errors import ConfigError, InputError
-from datafarm.planning.endpoints import CostFn, EndpointChoice, raw_choice
+from datafarm.planning.endpoints import CostFn, EndpointChoice, EndpointRefiner, raw_choice
 from datafarm.planning.tamp import PlannerConfig, Retimer, TaskPlan, join_segments, stroke_groups
 from datafarm.planning.trajopt import ExtraCost
 from datafarm.reference.bundle import ReferenceModel
@@ -86,6 +88,7 @@ class PlannerHooks:
     retimer: Retimer | None
     planner: PlannerConfig
     clock: OperatorClock
+    endpoint_refine: EndpointRefiner | None = None
 
 
 def _timed_cost(fn: CostFn, clock: OperatorClock) -> CostFn:
@@ -96,6 +99,16 @@ def _timed_cost(fn: CostFn, clock: OperatorClock) -> CostFn:
         return out
 
     return cost
+
+
+def _timed_refiner(fn: EndpointRefiner, clock: OperatorClock) -> EndpointRefiner:
+    def refine(candidates: Tensor, poses: Tensor, valid: Tensor) -> Tensor:
+        t0 = time.perf_counter()
+        out = fn(candidates, poses, valid)
+        clock.seconds["endpoint"] += time.perf_counter() - t0
+        return out
+
+    return refine
 
 
 def _timed_extra(fn: ExtraCost, clock: OperatorClock) -> ExtraCost:
@@ -128,8 +141,11 @@ def planner_hooks(
     planner: PlannerConfig | None = None,
     path: PathConfig | None = None,
     retiming: RetimeConfig | None = None,
+    refine: RefineConfig | None = None,
 ) -> PlannerHooks:
-    """The seams of `plan_task` for `mode` (see the module docstring)."""
+    """The seams of `plan_task` for `mode` (see the module docstring). Endpoint selection also
+    slides the IK candidates along their self-motion manifolds first (`refine`, default
+    `RefineConfig()`; `RefineConfig(steps=0)` is the paper's operator alone)."""
     check_mode(mode, model is not None)
     pcfg = planner or PlannerConfig()
     clock = OperatorClock()
@@ -139,13 +155,17 @@ def planner_hooks(
     assert model is not None
     path_cfg = path or PathConfig()
     e_cost = _timed_cost(endpoint_cost(model), clock) if "endpoint" in use else None
+    refine_cfg = refine or RefineConfig()
+    e_refine = None
+    if "endpoint" in use and refine_cfg.steps > 0:
+        e_refine = _timed_refiner(endpoint_refiner(model, refine_cfg), clock)
     extra = None
     if "path" in use:
         dtype = torch.float32 if pcfg.trajopt.dtype == "float32" else torch.float64
         extra = _timed_extra(path_cost(model, pcfg.trajopt.num_waypoints, pcfg.trajopt.dt, dtype), clock)
         pcfg = _with_path_weight(pcfg, path_cfg.lambda_path)
     retimer = make_retimer(model, retiming or RetimeConfig(), clock) if "timing" in use else None
-    return PlannerHooks(e_cost, extra, retimer, pcfg, clock)
+    return PlannerHooks(e_cost, extra, retimer, pcfg, clock, e_refine)
 
 
 def _with_path_weight(cfg: PlannerConfig, weight: float) -> PlannerConfig:
@@ -164,23 +184,32 @@ def endpoint_entry(label: str, choice: EndpointChoice, model: ReferenceModel | N
     entry: dict[str, Any] = {"label": label, "index": choice.index, "twin": choice.twin}
     if choice.candidates is None or choice.valid is None or choice.q_current is None:
         return entry
-    raw = raw_choice(choice.candidates, choice.valid, choice.q_current, choice.is_twin)
+    given = choice.candidates if choice.unrefined is None else choice.unrefined  # as the IK gave them
+    raw = raw_choice(given, choice.valid, choice.q_current, choice.is_twin)
     entry["raw_index"] = raw.index if raw is not None else None
+    entry["refined"] = choice.unrefined is not None
     if model is None:
         return entry
-    with torch.no_grad():
-        c = model.c_conf(choice.candidates.double()).double()  # (N,)
-    c = torch.where(choice.valid, c, torch.inf)
+
+    valid = choice.valid
+
+    def costs(q: Tensor) -> Tensor:
+        with torch.no_grad():
+            return torch.where(valid, model.c_conf(q.double()).double(), torch.inf)  # (N,)
+
+    c, c_given = costs(choice.candidates), costs(given)
     order = torch.argsort(c, stable=True)
     rank = torch.empty_like(order)
     rank[order] = torch.arange(order.numel())
     entry |= {
         "c_conf": [_finite(float(v)) for v in c],
         "c_conf_chosen": float(c[choice.index]),
-        "c_conf_raw": float(c[raw.index]) if raw is not None else None,
+        "c_conf_raw": float(c_given[raw.index]) if raw is not None else None,
         "rank_chosen": int(rank[choice.index]),
         "rank_raw": int(rank[raw.index]) if raw is not None else None,
     }
+    if choice.unrefined is not None:
+        entry["c_conf_unrefined"] = [_finite(float(v)) for v in c_given]
     return entry
 
 

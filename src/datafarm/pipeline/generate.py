@@ -166,7 +166,9 @@ def attempt(
     hooks.clock.reset()
     scene = sample_scene(task, seed)
     t0 = time.perf_counter()
-    result = plan_task(scene, hooks.planner, hooks.endpoint_cost, hooks.extra_path_cost, hooks.retimer)
+    result = plan_task(
+        scene, hooks.planner, hooks.endpoint_cost, hooks.extra_path_cost, hooks.retimer, hooks.endpoint_refine
+    )
     plan_s = time.perf_counter() - t0
     if isinstance(result, PlanFailure):
         times = _stage_times(plan_s, None, 0.0)

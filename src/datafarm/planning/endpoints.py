@@ -31,6 +31,10 @@ from datafarm.robot.kinematics import NUM_JOINTS, fk
 
 # cost(candidates (N, 7), q_current (7,)) -> (N,) lower is better (e.g. c_conf, or distance).
 CostFn = Callable[[Tensor, Tensor], Tensor]
+# refine(candidates (N, 7), poses (N, 4, 4), valid (N,)) -> (N, 7): candidates moved along their
+# self-motion manifolds, each still reaching its pose (the alignment stage's
+# `datafarm.align.endpoint.endpoint_refiner`).
+EndpointRefiner = Callable[[Tensor, Tensor, Tensor], Tensor]
 
 
 @dataclass(frozen=True)
@@ -64,7 +68,8 @@ class EndpointChoice:
     pose, the cost of every candidate (N,) (+inf where not admitted) and their ranks (N,)
     (0 = the chosen one, by increasing cost; -1 where not admitted). For the alignment record
     it also keeps what it chose from: the candidates (N, 7), their validity and twin flags (N,)
-    and the current configuration (7,)."""
+    and the current configuration (7,); `unrefined` (N, 7) holds the candidates as the IK gave
+    them when they were moved by an `EndpointRefiner` before the choice (None otherwise)."""
 
     index: int
     q: Tensor
@@ -75,6 +80,7 @@ class EndpointChoice:
     valid: Tensor | None = None
     is_twin: Tensor | None = None
     q_current: Tensor | None = None
+    unrefined: Tensor | None = None
 
 
 def twin_pose(T: Tensor) -> Tensor:

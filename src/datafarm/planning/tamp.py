@@ -8,12 +8,15 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
 2. for each pick/place pair, grasps of the object (`grasps.grasps_for`, filtered against the
    object itself and required to keep the TCP `min_tcp_height` above the support, because the
    2F-85's open pads reach ~2.0 cm and the open sphere set ~2.6 cm below the TCP), tried in a
-   fixed preference order (top-down first, then by tilt, then nearest the body's middle);
+   fixed preference order (top-down first, then by tilt, then nearest the body's middle; with an
+   endpoint cost the first few top-down ones are ranked by it first, `ordered_grasps`);
 3. IK candidates of the grasp pose and of its pi-twin; the *endpoint chooser* picks the grasp
    configuration (raw: `endpoints.raw_choice`, the valid candidate of the given pose nearest the
    current configuration; the alignment stage passes c_conf as `endpoint_cost`, which also admits
-   the twin). The place configuration is chosen the same way from the lift configuration, with
-   the grasp representative fixed. The four short moves around them (approach from the
+   the twin, and may first move the candidates with `endpoint_refine`). The place configuration
+   is chosen the same way from the lift configuration, with the grasp representative fixed; when
+   the twin is admitted, both representatives are tried and the one whose grasp and place cost
+   least together is kept (`_choose_pair`). The four short moves around them (approach from the
    pre-grasp, lift, place from the pre-place, retreat) are straight TCP lines tracked by damped
    Gauss-Newton from the chosen configuration (`cartesian_track`), so the fingers descend on
    their approach line;
@@ -47,8 +50,9 @@ Failure reasons (`PlanFailure.reason`): "no skeleton", "no placement", "no IK", 
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,6 +64,7 @@ from datafarm.planning.endpoints import (
     CostFn,
     EndpointChoice,
     EndpointConfig,
+    EndpointRefiner,
     choose_endpoint,
     ik_candidates,
     raw_choice,
@@ -128,7 +133,9 @@ class PlannerConfig:
         `trajopt`, fewer seeds and iterations: the straight line and the two via-point lifts
         start next to a feasible path, and this runs for every free segment of a plan).
         corner_radius: arc length (rad) of the rounding of a stroke's corners before retiming
-        (`blend_corners`).
+        (`blend_corners`). rank_grasps: with an endpoint cost (the aligned modes), the first this
+        many grasps of the preferred tilt that have IK are tried in order of their endpoints'
+        summed cost (`ordered_grasps`); the raw baseline keeps the fixed order.
     """
 
     min_tcp_height: float = 0.027
@@ -148,6 +155,7 @@ class PlannerConfig:
     trajopt: TrajOptConfig = field(default_factory=TrajOptConfig)
     aligned_trajopt: TrajOptConfig = field(default_factory=lambda: TrajOptConfig(num_seeds=3, iterations=80))
     corner_radius: float = 0.05
+    rank_grasps: int = 4
     timing: TimingConfig = field(default_factory=TimingConfig)
     rrt: RRTConfig = field(default_factory=lambda: RRTConfig(time_limit=10.0))
 
@@ -158,7 +166,7 @@ class PlannerConfig:
             )
         if self.straight_waypoints < 3:
             raise ConfigError(f"PlannerConfig.straight_waypoints must be >= 3, got {self.straight_waypoints}")
-        for name in ("max_skeletons", "max_placements", "max_grasps"):
+        for name in ("max_skeletons", "max_placements", "max_grasps", "rank_grasps"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.005 <= self.object_cell <= 0.1:
@@ -286,19 +294,29 @@ def held_object(
 # ---------------------------------------------------------------- grasps and endpoints
 
 
-EndpointChooser = Callable[[Tensor, Tensor, Tensor, Tensor], EndpointChoice | None]
+@dataclass(frozen=True)
+class EndpointChooser:
+    """How grasp and place configurations are chosen from their IK candidates.
 
+    cost: None is the raw baseline (`raw_choice`: nearest the current configuration, the given
+    pose only); otherwise the argmin of cost (candidates (N, 7), q_current (7,)) -> (N,) over the
+    pose's and its twin's candidates (the alignment stage's c_conf). refine: optional
+    `EndpointRefiner` applied to the candidates before any choice (the alignment stage slides
+    them along their self-motion manifolds).
+    """
 
-def make_chooser(endpoint_cost: CostFn | None) -> EndpointChooser:
-    """The endpoint chooser of a grasp/place configuration: raw (nearest, no twin) when
-    `endpoint_cost` is None, else argmin of the cost over the pose's and its twin's candidates."""
+    cost: CostFn | None = None
+    refine: EndpointRefiner | None = None
 
-    def choose(q: Tensor, valid: Tensor, q_current: Tensor, is_twin: Tensor) -> EndpointChoice | None:
-        if endpoint_cost is None:
+    def __call__(self, q: Tensor, valid: Tensor, q_current: Tensor, is_twin: Tensor) -> EndpointChoice | None:
+        if self.cost is None:
             return raw_choice(q, valid, q_current, is_twin)
-        return choose_endpoint(q, valid, q_current, endpoint_cost, is_twin, allow_twin=True)
+        return choose_endpoint(q, valid, q_current, self.cost, is_twin, allow_twin=True)
 
-    return choose
+
+def make_chooser(endpoint_cost: CostFn | None, refine: EndpointRefiner | None = None) -> EndpointChooser:
+    """The endpoint chooser of a grasp/place configuration (see `EndpointChooser`)."""
+    return EndpointChooser(endpoint_cost, refine)
 
 
 def grasp_order(grasps: GraspSet) -> list[int]:
@@ -375,6 +393,50 @@ class PickPlaceConfigs:
     choices: dict[str, EndpointChoice]
 
 
+def _choose_pair(
+    q: Tensor,
+    valid: Tensor,
+    is_twin: Tensor,
+    q_current: Tensor,
+    choose: EndpointChooser,
+    cfg: PlannerConfig,
+    T_grasp: Tensor,
+    T_place: Tensor,
+    twin_ok: bool = True,
+) -> tuple[EndpointChoice, EndpointChoice, Tensor, np.ndarray, np.ndarray] | None:
+    """Grasp and place configurations of one grasp from candidates q (2, N, 7), valid (2, N).
+
+    The grasp representative (the pose or its pi-twin, `is_twin` (N,)) holds for the whole
+    pick-and-place, so for each representative the grasp is chosen from q_current and the place
+    from the end of the lift, and the representative whose two choices cost least in sum is
+    taken (the raw chooser admits only the given pose; `twin_ok` False: neither does this, the
+    grasp set does not admit the twin). The place is chosen with the representative fixed, so
+    its candidates all count as the pose's own there. Returns (grasp choice, place choice,
+    lift configuration, lift path, path to the pre-grasp), or None when no representative has
+    both endpoints and the short grasp moves.
+    """
+    best, best_cost = None, math.inf
+    n = cfg.straight_waypoints
+    for twin in (False, True) if twin_ok else (False,):
+        side = is_twin == twin
+        grasp = choose(q[0], valid[0] & side, q_current, is_twin)
+        if grasp is None:
+            continue
+        T_g = twin_pose(T_grasp) if twin else T_grasp
+        to_pre = cartesian_track(grasp.q, T_g, pregrasp_poses(T_g, cfg.grasp.pregrasp_offset), n)
+        lift = cartesian_track(grasp.q, T_g, lift_poses(T_g, cfg.grasp.lift_height), n)
+        if to_pre is None or lift is None:
+            continue
+        q_lift = torch.from_numpy(lift[-1])
+        place = choose(q[1], valid[1] & side, q_lift, torch.zeros_like(is_twin))
+        if place is None:
+            continue
+        cost = float(grasp.cost[grasp.index]) + float(place.cost[place.index])
+        if cost < best_cost:
+            best, best_cost = (grasp, place, q_lift, lift, to_pre), cost
+    return best
+
+
 def pick_place_configs(
     T_world_obj: np.ndarray,
     T_world_place: np.ndarray,
@@ -389,22 +451,28 @@ def pick_place_configs(
     T_grasp = torch.from_numpy(T_world_obj) @ T_og  # (4, 4)
     T_place = torch.from_numpy(T_world_place) @ T_og
     cands = ik_candidates(torch.stack([T_grasp, T_place]), with_twin=True, config=cfg.endpoint)
-    grasp_choice = choose(cands.q[0], cands.valid[0], q_current, cands.is_twin)
-    if grasp_choice is None:
+    q_cands, unrefined = cands.q, None
+    if choose.refine is not None:
+        K = cands.is_twin.numel()
+        poses = torch.stack([T_grasp, T_place])[:, None].expand(2, K, 4, 4).clone()  # (2, K, 4, 4)
+        poses[:, cands.is_twin] = twin_pose(poses[:, cands.is_twin])
+        unrefined = cands.q
+        q_cands = choose.refine(cands.q.reshape(-1, 7), poses.reshape(-1, 4, 4), cands.valid.reshape(-1))
+        q_cands = q_cands.reshape(cands.q.shape)
+    twin_ok = grasps.twin(g) is not None
+    pair = _choose_pair(
+        q_cands, cands.valid, cands.is_twin, q_current, choose, cfg, T_grasp, T_place, twin_ok
+    )
+    if pair is None:
         return None
+    grasp_choice, place_choice, q_lift, lift, to_pre = pair
+    if unrefined is not None:
+        grasp_choice = dataclasses.replace(grasp_choice, unrefined=unrefined[0])
+        place_choice = dataclasses.replace(place_choice, unrefined=unrefined[1])
     twin = grasp_choice.twin
     if twin:  # the twin representative: the same grasp turned by pi about the approach axis
         T_grasp, T_place = twin_pose(T_grasp), twin_pose(T_place)
     n = cfg.straight_waypoints
-    to_pre = cartesian_track(grasp_choice.q, T_grasp, pregrasp_poses(T_grasp, cfg.grasp.pregrasp_offset), n)
-    lift = cartesian_track(grasp_choice.q, T_grasp, lift_poses(T_grasp, cfg.grasp.lift_height), n)
-    if to_pre is None or lift is None:
-        return None
-    valid_place = cands.valid[1] & (cands.is_twin == twin)  # the representative is fixed by now
-    q_lift = torch.from_numpy(lift[-1])
-    place_choice = choose(cands.q[1], valid_place, q_lift, torch.zeros_like(cands.is_twin))
-    if place_choice is None:
-        return None
     to_preplace = cartesian_track(place_choice.q, T_place, lift_poses(T_place, cfg.grasp.lift_height), n)
     retreat = cartesian_track(place_choice.q, T_place, pregrasp_poses(T_place, cfg.grasp.pregrasp_offset), n)
     if to_preplace is None or retreat is None:
@@ -768,6 +836,50 @@ def _pick_place_specs(
     ]
 
 
+def ordered_grasps(
+    T_world_obj: np.ndarray,
+    T_world_place: np.ndarray,
+    grasps: GraspSet,
+    q_current: Tensor,
+    choose: EndpointChooser,
+    cfg: PlannerConfig,
+    clock: _Clock,
+) -> Iterator[PickPlaceConfigs]:
+    """The pick-and-place configurations of the grasps that have IK, in the order to try them.
+
+    Raw (no endpoint cost): `grasp_order`. With an endpoint cost, the first `cfg.rank_grasps`
+    grasps of the leading tilt (top-down when there is one) that have IK come first, sorted by
+    the summed cost of their grasp and place endpoints (c_conf in the aligned modes: a posture
+    typical of the reference at both ends), then the rest in `grasp_order`. Computed lazily.
+    """
+    order = grasp_order(grasps)
+    ranked: list[PickPlaceConfigs] = []
+    rest = order
+    if choose.cost is not None and order:
+        lead = round(abs(float(grasps.tilt[order[0]])), 6)
+        head = [g for g in order if round(abs(float(grasps.tilt[g])), 6) == lead]
+        done = 0
+        for g in head:
+            if len(ranked) >= cfg.rank_grasps:
+                break
+            done += 1
+            t0 = time.perf_counter()
+            pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg)
+            clock.add("grasp_ik", t0)
+            if pp is not None:
+                ranked.append(pp)
+        ranked.sort(key=lambda pp: sum(float(c.cost[c.index]) for c in pp.choices.values()))
+        seen = set(head[:done])
+        rest = [g for g in order if g not in seen]
+    yield from ranked
+    for g in rest:
+        t0 = time.perf_counter()
+        pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg)
+        clock.add("grasp_ik", t0)
+        if pp is not None:
+            yield pp
+
+
 def _realise_pick_place(
     problem: Problem,
     st: _State,
@@ -785,17 +897,11 @@ def _realise_pick_place(
     grasps = grasps_for(kind, robot_spheres("open"), cfg.grasp)
     high = grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height
     grasps = grasps.subset(high)
-    order = grasp_order(grasps)
     clock.add("grasp_ik", t0)
     tried, last = 0, _MotionError("no IK", f"pick({obj}): no grasp with IK for all six poses")
-    for g in order:
+    for pp in ordered_grasps(st.poses[obj], T_place, grasps, st.q, choose, cfg, clock):
         if tried >= cfg.max_grasps:
             break
-        t0 = time.perf_counter()
-        pp = pick_place_configs(st.poses[obj], T_place, grasps, g, st.q, choose, cfg)
-        clock.add("grasp_ik", t0)
-        if pp is None:
-            continue
         tried += 1
         try:
             steps, records = _plan_specs(
@@ -877,6 +983,7 @@ def plan_task(
     endpoint_cost: CostFn | None = None,
     extra_path_cost: ExtraCost | None = None,
     retimer: Retimer | None = None,
+    endpoint_refine: EndpointRefiner | None = None,
 ) -> TaskPlan | PlanFailure:
     """Plan `scene`'s task (see the module docstring): a `TaskPlan`, or a `PlanFailure` with its reason.
 
@@ -885,11 +992,13 @@ def plan_task(
     `config.path_weight`, is added to the trajectory optimiser's objective (the alignment stage's
     lambda_path c_traj), and free segments are then optimised with it even when their straight
     line is feasible. retimer (see `Retimer`): replaces the raw timing of every stroke of the
-    solved plan (`retime_strokes`; the alignment stage's encoder retiming).
+    solved plan (`retime_strokes`; the alignment stage's encoder retiming). endpoint_refine
+    (see `EndpointRefiner`): moves the IK candidates before the endpoint choice (the alignment
+    stage slides them downhill in c_conf along their self-motion manifolds).
     """
     cfg = config or PlannerConfig()
     clock = _Clock()
-    choose = make_chooser(endpoint_cost)
+    choose = make_chooser(endpoint_cost, endpoint_refine)
     t0 = time.perf_counter()
     problem = problem_from_scene(scene)
     skeletons = plan_skeletons(problem, cfg.search)[: cfg.max_skeletons]
