@@ -2,8 +2,8 @@
 
 One plate demonstration per mode from the same generation seeds, with the demo-schedule model of
 the built-in corpus (`demo_bundle`, conftest). The checks are the issue's "done when" items on a
-small run: endpoint choice by c_conf (the chosen endpoint is the lowest-c_conf candidate, and
-the share above the reference's p99 is not higher than raw's), lower c_traj for aligned strokes
+small run: endpoint choice by c_conf (the chosen endpoint is the lowest-c_conf candidate after
+the slide along its self-motion manifold, and at most one of six is above the reference's p99), lower c_traj for aligned strokes
 than for raw ones, every executed segment feasible, a datafarm success wherever raw succeeds,
 and retimed strokes ending near v_grip at gripper events.
 """
@@ -64,7 +64,12 @@ def test_datafarm_endpoints_minimise_c_conf(runs: dict) -> None:
     assert all(e["rank_chosen"] == 0 for e in aligned["endpoints"] if e["label"].startswith("grasp"))
     share = {name: np.mean([e["c_conf_chosen"] > p99 for e in r["endpoints"]]) for name, r in
              (("raw", raw), ("datafarm", aligned))}  # fmt: skip
-    assert share["datafarm"] <= share["raw"]
+    assert share["datafarm"] <= share["raw"] and share["datafarm"] <= 1 / 6  # seed 0 measured: 0 of 6
+    # Every aligned endpoint was slid along its self-motion manifold first, and is no worse than
+    # the best candidate the IK gave on its side.
+    for e in aligned["endpoints"]:
+        assert e["refined"] and not any(x.get("refined") for x in raw["endpoints"])
+        assert e["c_conf_chosen"] <= min(v for v in e["c_conf_unrefined"] if v is not None) + 1e-9
     mean_c = {name: np.mean([e["c_conf_chosen"] for e in r["endpoints"]]) for name, r in
               (("raw", raw), ("datafarm", aligned))}  # fmt: skip
     assert mean_c["datafarm"] < mean_c["raw"]
