@@ -214,6 +214,26 @@ def test_limit_penalty_is_zero_when_slow_and_positive_exactly_when_a_limit_is_br
     assert float(penalty[-1]) == 0.0 and float(penalty[0]) > float(penalty[3])
 
 
+def test_limit_penalty_of_a_batch_is_each_rows_own_penalty() -> None:
+    """Rows of very different durations are evaluated in groups (`frame_groups`), each padded
+    only to its own longest row: every row's penalty and gradient are those of the row alone."""
+    rng = np.random.default_rng(11)
+    path = arc_length_path([smooth_stroke(rng, 60, 0.8) for _ in range(5)])
+    theta = torch.tensor(rng.normal(0.0, 1.0, (5, 64)), requires_grad=True)
+    tau = torch.tensor([0.55, 0.9, 3.0, 12.0, 0.7], dtype=torch.float64, requires_grad=True)
+    cfg = RetimeConfig(limit_margin=0.3)
+    batch = limit_penalty(theta, tau, path, cfg)
+    assert float(batch.detach().min()) > 0
+    grad_theta, grad_tau = torch.autograd.grad(batch.sum(), (theta, tau))
+    for b in range(5):
+        row = torch.tensor([b])
+        alone = limit_penalty(theta[row], tau[row], path.rows(row), cfg)
+        torch.testing.assert_close(batch[b : b + 1], alone, rtol=1e-12, atol=1e-12)
+        g_theta, g_tau = torch.autograd.grad(alone.sum(), (theta, tau))
+        torch.testing.assert_close(grad_theta[b], g_theta[b], rtol=1e-10, atol=1e-12)
+        torch.testing.assert_close(grad_tau[b], g_tau[b], rtol=1e-10, atol=1e-12)
+
+
 def test_spline_accelerations_are_the_cubic_splines_knot_accelerations() -> None:
     """Inside (10 samples from the ends) they match scipy's CubicSpline to 0.5 % of the peak, and
     the peaks exceed the finite differences' (why the executed check is not the FD one)."""

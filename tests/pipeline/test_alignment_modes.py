@@ -3,9 +3,9 @@
 One plate demonstration per mode from the same generation seeds, with the demo-schedule model of
 the built-in corpus (`demo_bundle`, conftest). The checks are the issue's "done when" items on a
 small run: endpoint choice by c_conf (the chosen endpoint is the lowest-c_conf candidate after
-the slide along its self-motion manifold, and at most one of six is above the reference's p99), lower c_traj for aligned strokes
-than for raw ones, every executed segment feasible, a datafarm success wherever raw succeeds,
-and retimed strokes ending near v_grip at gripper events.
+the slide along its self-motion manifold, and at most one of six is above the reference's
+p99), lower c_traj for aligned strokes than for raw ones, every executed segment feasible, a
+datafarm success wherever raw succeeds, and retimed strokes ending near v_grip at gripper events.
 """
 
 from __future__ import annotations

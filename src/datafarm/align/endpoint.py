@@ -15,15 +15,16 @@ configuration).
 **Sliding along the self-motion manifold** (not in the paper; `refine_candidates`,
 `RefineConfig`). The arm is redundant: each pose is reached along a one-dimensional family of
 configurations. Our IK returns its 12 candidates spread over that family by farthest-point
-selection, so most of them are extreme postures, and in session-3 runs of the three tasks the
-best of a pose's and its twin's candidates was still above the reference's 99th percentile of
-c_conf for 8-14 % of grasps and 33-44 % of places (the paper's IK, cuRobo's, pulls its seeds
-toward a retract configuration). Before the argmin, each valid candidate is therefore moved
-downhill in c_conf along its own family: a projected gradient step (I - J+ J) grad c_conf, of
-adaptive length, followed by Gauss-Newton steps that put the TCP back on the pose, accepted only
-when c_conf falls and the pose is still met to 1 mm / 0.01 rad inside the joint limits (minus a
-margin). The candidates stay distinct local minima near the IK's solutions; `RefineConfig(steps=0)`
-is the paper's operator exactly.
+selection, so most of them are extreme postures: over the endpoints of 20 raw demonstrations per
+task (demo model), the best of a pose's and its twin's candidates was still above the
+reference's 99th percentile of c_conf for 8-14 % of grasps and, on the grasp's side, 33-44 % of
+places (the paper's IK, cuRobo's, pulls its seeds toward a retract configuration). Before the
+argmin, each valid candidate is therefore moved downhill in c_conf along its own family: a
+projected gradient step (I - J+ J) grad c_conf, of adaptive length, followed by Gauss-Newton
+steps that put the TCP back on the pose, accepted only when c_conf falls and the pose is still
+met to 1 mm / 0.01 rad inside the joint limits (minus a margin). Each candidate only goes
+downhill from its own IK solution (two may end at the same minimum); `RefineConfig(steps=0)` is
+the paper's operator exactly.
 
 Planner-agnostic: plain arrays in, an `EndpointChoice` out, with any object that has
 ``c_conf(q (..., 7)) -> (...)`` (a `datafarm.reference.ReferenceModel`, or a bare GMM).
