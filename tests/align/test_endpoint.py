@@ -321,24 +321,30 @@ def test_pick_place_configs_take_the_representative_cheapest_for_grasp_and_place
 def test_aligned_grasps_are_tried_in_order_of_their_endpoints_summed_c_conf(
     gmm: GaussianMixtureModel,
 ) -> None:
+    """The preferred site's grasps (top-down at the body's middle, different heights) are
+    re-ranked by grasp + place cost; everything after them keeps the fixed order."""
     cfg = PlannerConfig()
-    grasps = grasps_for(CATALOG["brown_plush"], robot_spheres("open"), cfg.grasp)
+    grasps = grasps_for(CATALOG["blue_elephant"], robot_spheres("open"), cfg.grasp)
     T_obj = pose_matrix((0.55, 0.15, 0.0), (math.cos(0.4), 0.0, 0.0, math.sin(0.4)))
     T_place = pose_matrix((0.45, -0.25, 0.0), (math.cos(1.1), 0.0, 0.0, math.sin(1.1)))
-    aligned = make_chooser(endpoint_cost(gmm), endpoint_refiner(gmm))
-    got = list(itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, aligned, cfg, _Clock()), 6))
-    totals = [sum(float(c.cost[c.index]) for c in pp.choices.values()) for pp in got]
-    head = got[: cfg.rank_grasps]
-    assert totals[: cfg.rank_grasps] == sorted(totals[: cfg.rank_grasps])
-    assert all(abs(float(grasps.tilt[pp.grasp_index])) < 1e-9 for pp in head)  # all top-down
     order = grasp_order(grasps)
+
+    def site(g: int) -> tuple[float, float]:
+        return round(abs(float(grasps.tilt[g])), 6), round(abs(float(grasps.T_obj_tcp[g, 0, 3])), 6)
 
     def primary(i: int) -> int:
         twin = grasps.twin(i)
         return i if twin is None else min(i, twin)
 
-    primaries = {primary(pp.grasp_index) for pp in head}
-    assert primaries == set(order[: cfg.rank_grasps])  # the first four of the fixed order, re-ranked
+    lead = [g for g in order if site(g) == site(order[0])][: cfg.rank_grasps]
+    assert len(lead) >= 2 and site(order[0]) == (0.0, 0.0)  # two heights at the middle
+    aligned = make_chooser(endpoint_cost(gmm), endpoint_refiner(gmm))
+    got = list(itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, aligned, cfg, _Clock()), 5))
+    totals = [sum(float(c.cost[c.index]) for c in pp.choices.values()) for pp in got]
+    k = len(lead)
+    assert totals[:k] == sorted(totals[:k])
+    assert {primary(pp.grasp_index) for pp in got[:k]} == set(lead)
+    assert [primary(pp.grasp_index) for pp in got[k:]] == [g for g in order if g not in lead][: len(got) - k]
     raw = list(
         itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, make_chooser(None), cfg, _Clock()), 4)
     )

@@ -9,7 +9,8 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    object itself and required to keep the TCP `min_tcp_height` above the support, because the
    2F-85's open pads reach ~2.0 cm and the open sphere set ~2.6 cm below the TCP), tried in a
    fixed preference order (top-down first, then by tilt, then nearest the body's middle; with an
-   endpoint cost the first few top-down ones are ranked by it first, `ordered_grasps`);
+   endpoint cost the preferred site's grasps, which differ in height, are ranked by it first,
+   `ordered_grasps`);
 3. IK candidates of the grasp pose and of its pi-twin; the *endpoint chooser* picks the grasp
    configuration (raw: `endpoints.raw_choice`, the valid candidate of the given pose nearest the
    current configuration; the alignment stage passes c_conf as `endpoint_cost`, which also admits
@@ -134,8 +135,9 @@ class PlannerConfig:
         start next to a feasible path, and this runs for every free segment of a plan).
         corner_radius: arc length (rad) of the rounding of a stroke's corners before retiming
         (`blend_corners`). rank_grasps: with an endpoint cost (the aligned modes), the first this
-        many grasps of the preferred tilt that have IK are tried in order of their endpoints'
-        summed cost (`ordered_grasps`); the raw baseline keeps the fixed order.
+        many grasps of the preferred site (tilt and place on the body) that have IK are tried
+        in order of their endpoints' summed cost (`ordered_grasps`); the raw baseline keeps the
+        fixed order.
     """
 
     min_tcp_height: float = 0.027
@@ -848,16 +850,23 @@ def ordered_grasps(
     """The pick-and-place configurations of the grasps that have IK, in the order to try them.
 
     Raw (no endpoint cost): `grasp_order`. With an endpoint cost, the first `cfg.rank_grasps`
-    grasps of the leading tilt (top-down when there is one) that have IK come first, sorted by
-    the summed cost of their grasp and place endpoints (c_conf in the aligned modes: a posture
-    typical of the reference at both ends), then the rest in `grasp_order`. Computed lazily.
+    grasps that have IK among those of the leading site class (the first grasp's tilt and
+    distance from the body's middle: top-down at the middle when there is one; they differ in
+    TCP height) come first, sorted by the summed cost of their grasp and place endpoints (c_conf
+    in the aligned modes: a posture typical of the reference at both ends), then the rest in
+    `grasp_order`. Computed lazily. Ranking across sites was tried and dropped: on plate seed 2
+    it picked a top-down grasp 1 cm off the blue elephant's middle, whose palm then pressed the
+    toy with 81 N at closing (the middle grasp: no contact).
     """
     order = grasp_order(grasps)
     ranked: list[PickPlaceConfigs] = []
     rest = order
+
+    def site(g: int) -> tuple[float, float]:
+        return round(abs(float(grasps.tilt[g])), 6), round(abs(float(grasps.T_obj_tcp[g, 0, 3])), 6)
+
     if choose.cost is not None and order:
-        lead = round(abs(float(grasps.tilt[order[0]])), 6)
-        head = [g for g in order if round(abs(float(grasps.tilt[g])), 6) == lead]
+        head = [g for g in order if site(g) == site(order[0])]
         done = 0
         for g in head:
             if len(ranked) >= cfg.rank_grasps:
