@@ -27,6 +27,7 @@ from datafarm.align.retime import (
     initial_durations,
     junction_speeds,
     limit_penalty,
+    limit_ratio_samples,
     optimise_timing,
     pchip_eval,
     pchip_slopes,
@@ -212,6 +213,29 @@ def test_limit_penalty_is_zero_when_slow_and_positive_exactly_when_a_limit_is_br
     assert np.all(penalty[peak > 1.02] > 0) and np.all(penalty[peak < 0.98] == 0), (peak, penalty)
     assert bool((peak > 1.02).any()) and bool((peak < 0.98).any())
     assert float(penalty[-1]) == 0.0 and float(penalty[0]) > float(penalty[3])
+
+
+def test_limit_ratios_are_those_of_the_executed_samples_for_durations_off_the_grid() -> None:
+    """The penalty sees the samples `check_candidates` executes (tau rounded up to control
+    steps), whatever tau: off the grid its ratios are those of the rounded-up duration scaled by
+    tau_r / tau (velocity) and its square (acceleration), and they are within 12 % of the
+    executed check's (the checker's spline between the samples). Sampling the unrounded tau
+    at k dt instead saw other phases of the C1 time scaling, accelerations up to 25 % low."""
+    cost = _random_cost(0, torch.float64)
+    rng = np.random.default_rng(12)
+    path = arc_length_path([smooth_stroke(rng, 80, 0.8)]).rows(torch.zeros(8, dtype=torch.int64))
+    theta = torch.tensor(rng.normal(0.0, 0.3, (8, 64)))
+    tau = torch.tensor(rng.uniform(1.2, 3.0, 8))  # off the 0.01 s grid
+    cfg = RetimeConfig()
+    check = check_candidates(theta, tau, path, cost, cfg, 0.07)
+    width = int(torch.round(check.tau.max() / cfg.control_dt)) + 1
+    r_v, r_a = (r.amax(-1).numpy() for r in limit_ratio_samples(theta, tau, path, cfg, width))
+    on_v, on_a = (r.amax(-1).numpy() for r in limit_ratio_samples(theta, check.tau, path, cfg, width))
+    stretch = (check.tau / tau).numpy()
+    np.testing.assert_allclose(r_v, on_v * stretch, rtol=1e-9)
+    np.testing.assert_allclose(r_a, on_a * stretch**2, rtol=1e-9)
+    np.testing.assert_allclose(on_v, check.v_ratio.numpy(), rtol=0.12)
+    np.testing.assert_allclose(on_a, check.a_ratio.numpy(), rtol=0.12)
 
 
 def test_limit_penalty_of_a_batch_is_each_rows_own_penalty() -> None:

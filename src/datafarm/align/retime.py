@@ -566,38 +566,57 @@ def spline_accelerations(a: Tensor, valid: Tensor) -> Tensor:
 PENALTY_OVERHEAD_SAMPLES = 2000
 
 
-def _limit_penalty_rows(
+def executed_sample_count(tau: Tensor, dt: float) -> Tensor:
+    """Control samples (B,) int64 of each row once its tau (B,) is rounded up to whole steps of dt."""
+    return torch.round(round_up_duration(tau.detach(), dt) / dt).to(torch.int64) + 1
+
+
+def limit_ratio_samples(
     theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig, width: int
-) -> Tensor:
-    """`limit_penalty` of rows that have at most `width` control samples each: (B,)."""
-    dt = config.control_dt
-    n = torch.floor(tau.detach() / dt + TIME_TOL).to(torch.int64) + 1  # (B,)
+) -> tuple[Tensor, Tensor]:
+    """Peak ratios over joints of |v| / v_max (B, width - 1) and of the executor's spline |a| /
+    a_max (B, width - 2) at the executed control samples of rows that have at most `width` of
+    them (padding: zeros). Differentiable in theta and tau."""
+    n = executed_sample_count(tau, config.control_dt)  # (B,)
     k = torch.arange(width, dtype=tau.dtype, device=tau.device)
-    t = torch.minimum(k[None, :] * dt, tau[:, None])  # (B, N); padding repeats tau (zero steps)
-    q = path(time_scaling(theta, tau, t))  # (B, N, 7)
+    # The samples `check_candidates` executes: phases k / (n - 1) of the rounded-up duration,
+    # here at spacing h = tau / (n - 1) (a little under control_dt, and differentiable in tau).
+    # Sampling at k dt of the unrounded tau instead puts the samples at other phases of the
+    # C1 time scaling, whose second derivative jumps at the knots: the accelerations the
+    # penalty saw could then be 20 % under the executed ones.
+    u = torch.clamp(k[None, :] / (n - 1)[:, None].to(tau.dtype), max=1.0)  # (B, N); padding repeats 1
+    h = (tau / (n - 1).to(tau.dtype))[:, None, None]  # (B, 1, 1)
+    q = path(time_scaling(theta, tau, u * tau[:, None]))  # (B, N, 7)
     limits = _scaled_limits(config)
     v_max = torch.tensor(limits.v_max, dtype=q.dtype, device=q.device)
     a_max = torch.tensor(limits.a_max, dtype=q.dtype, device=q.device)
-    v = (q[:, 1:] - q[:, :-1]) / dt  # (B, N - 1, 7)
+    v = (q[:, 1:] - q[:, :-1]) / h  # (B, N - 1, 7)
     valid_a = k[None, :-2] < (n - 2)[:, None]  # padding's zero steps would fake a stop
-    a = spline_accelerations((v[:, 1:] - v[:, :-1]) / dt, valid_a)  # (B, N - 2, 7)
+    a = spline_accelerations((v[:, 1:] - v[:, :-1]) / h, valid_a)  # (B, N - 2, 7)
+    return (v.abs() / v_max).amax(-1), (a.abs() / a_max).amax(-1)
+
+
+def _limit_penalty_rows(
+    theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig, width: int
+) -> Tensor:
+    """`limit_penalty` of rows that have at most `width` executed control samples each: (B,)."""
+    r_v, r_a = limit_ratio_samples(theta, tau, path, config, width)
     margin = config.limit_margin
-    over_v = torch.relu((v.abs() / v_max).amax(-1) - margin) ** 2
-    over_a = torch.relu((a.abs() / a_max).amax(-1) - margin) ** 2
-    return over_v.sum(-1) + over_a.sum(-1)
+    return (torch.relu(r_v - margin) ** 2).sum(-1) + (torch.relu(r_a - margin) ** 2).sum(-1)
 
 
 def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig) -> Tensor:
     """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, r_k being the peak
-    ratio over joints of |v| / v_max (finite differences at control_dt) and of |a| / a_max of
-    the executor's cubic spline through the samples (`spline_accelerations`; what
-    `check_candidates` measures, up to the spline's end conditions): theta (B, M), tau (B,) ->
-    (B,). Differentiable in theta and tau (the number of samples, floor(tau / dt) + 1, is not).
+    ratio over joints of |v| / v_max (finite differences) and of |a| / a_max of the executor's
+    cubic spline through the samples (`spline_accelerations`), at the samples `check_candidates`
+    executes (tau rounded up to control steps; what it measures, up to the spline's end
+    conditions): theta (B, M), tau (B,) -> (B,). Differentiable in theta and tau (the number of
+    samples is not).
 
     Rows are evaluated in groups of similar sample count (`frame_groups`), so that the short
     strokes of a batch are not padded to the longest one.
     """
-    n = torch.floor(tau.detach() / config.control_dt + TIME_TOL).to(torch.int64) + 1  # (B,)
+    n = executed_sample_count(tau, config.control_dt)  # (B,)
     groups = frame_groups(n.cpu().numpy(), PENALTY_OVERHEAD_SAMPLES)
     parts = []
     for g in groups:
