@@ -327,6 +327,8 @@ def test_report_folder_holds_the_markdown_the_figures_and_the_metrics(report: di
     text = (out / "report.md").read_text()
     for fname in report_build.FIGURES:
         assert f"]({fname})" in text  # relative links
+    assert "*c_traj of the segments" in text and "*C_traj" not in text  # symbols keep their case
+    assert "*Moving frames projected" in text
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no temporary folder left
     assert report["messages"][0].startswith("reading reference") and "figures" in report["messages"][-1]
 

@@ -24,6 +24,13 @@ PERCENT_KEYS = frozenset(
 )
 
 
+def sentence_case(caption: str) -> str:
+    """The caption with its first letter capitalised, unless it opens with a symbol such as
+    c_traj or c_conf (whose case is its name)."""
+    first = caption.split(" ", 1)[0]
+    return caption if "_" in first else caption[:1].upper() + caption[1:]
+
+
 def fmt(x: Any, pct: bool = False) -> str:
     """A number for a table: 'n/a' for None or non-finite, '74 %' for a share, else 3 digits."""
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
@@ -160,7 +167,7 @@ def render_markdown(metrics: dict[str, Any]) -> str:
             "",
             f"![{caption}]({fname})",
             "",
-            f"*{caption[0].upper()}{caption[1:]}.*",
+            f"*{sentence_case(caption)}.*",
             "",
         ]
         if fname == "descriptors.png":
