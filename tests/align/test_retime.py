@@ -220,7 +220,7 @@ def test_limit_ratios_are_those_of_the_executed_samples_for_durations_off_the_gr
     steps), whatever tau: off the grid its ratios are those of the rounded-up duration scaled by
     tau_r / tau (velocity) and its square (acceleration), and they are within 12 % of the
     executed check's (the checker's spline between the samples). Sampling the unrounded tau
-    at k dt instead saw other phases of the C1 time scaling, accelerations up to 25 % low."""
+    at k dt instead saw other phases of the C1 time scaling, accelerations up to 24 % low."""
     cost = _random_cost(0, torch.float64)
     rng = np.random.default_rng(12)
     path = arc_length_path([smooth_stroke(rng, 80, 0.8)]).rows(torch.zeros(8, dtype=torch.int64))

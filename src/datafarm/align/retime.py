@@ -583,7 +583,7 @@ def limit_ratio_samples(
     # here at spacing h = tau / (n - 1) (a little under control_dt, and differentiable in tau).
     # Sampling at k dt of the unrounded tau instead puts the samples at other phases of the
     # C1 time scaling, whose second derivative jumps at the knots: the accelerations the
-    # penalty saw could then be 20 % under the executed ones.
+    # penalty saw could then be 24 % under the executed ones.
     u = torch.clamp(k[None, :] / (n - 1)[:, None].to(tau.dtype), max=1.0)  # (B, N); padding repeats 1
     h = (tau / (n - 1).to(tau.dtype))[:, None, None]  # (B, 1, 1)
     q = path(time_scaling(theta, tau, u * tau[:, None]))  # (B, N, 7)
