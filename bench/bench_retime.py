@@ -17,7 +17,13 @@ c_traj before retiming.
 2. The same batched run without the limit penalty (`RetimeConfig.lambda_limit = 0`, the
    paper's objective alone): rejected candidates, fallback strokes, boundary speeds and c_traj
    against the penalised run's, and the penalty's time cost as a ratio.
-3. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
+3. The compute floor of the paper's settings: one c_traj forward + backward (the encoder
+   alone: no time scaling, no limit penalty, no Adam) on a batch of 16 candidates per stroke,
+   each as long as that stroke's retimed result, times 500 iterations, per segment. No
+   retimer that runs the paper's 16 candidates for 500 iterations through this encoder can be
+   faster than this on the machine at hand; its ratio to the 0.5 s target says how far the
+   target is from what the hardware allows.
+4. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
    both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, their
    peak limit ratios at the control timestep, and its compute time per segment against ours.
 
@@ -41,7 +47,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from datafarm.align.retime import CostModel, RetimeConfig, RetimedStroke, arc_length_path, retime
+from datafarm.align.retime import (
+    CostModel,
+    RetimeConfig,
+    RetimedStroke,
+    arc_length_path,
+    c_traj_of_frames,
+    frame_counts,
+    frame_times,
+    retime,
+)
 from datafarm.planning.timing import time_scale
 from datafarm.reference.latent import LatentConfig, fit_trajectory_cost
 from datafarm.reference.synthetic import synthesize
@@ -148,6 +163,27 @@ def compare_toppra(
     }
 
 
+def encoder_floor(model: CostModel, out: list[RetimedStroke], cfg: RetimeConfig, reps: int = 5) -> float:
+    """Seconds of one c_traj forward + backward on n_candidates rows per stroke, each row as long
+    as its stroke's retimed duration (the batch an Adam iteration scores), median of `reps`."""
+    tau = torch.tensor([o.duration for o in out], dtype=torch.float64).repeat_interleave(cfg.n_candidates)
+    t = frame_times(tau, cfg.fs)  # (B, N)
+    n = frame_counts(tau, cfg.fs)  # (B,)
+    width = t.shape[1]
+    rows = []
+    for o in out:  # each stroke's own 15 Hz frames, padded with its last one
+        q15 = torch.tensor(o.q15)
+        rows.append(torch.cat([q15, q15[-1:].expand(max(width - len(q15), 0), -1)])[:width])
+    q0 = torch.stack(rows).repeat_interleave(cfg.n_candidates, dim=0)  # (B, N, 7)
+    seconds = []
+    for _ in range(reps + 1):  # the first call prepares the shapes' kernels: not counted
+        q = q0.clone().requires_grad_(True)
+        w0 = time.perf_counter()
+        c_traj_of_frames(model, q, t, n).sum().backward()
+        seconds.append(time.perf_counter() - w0)
+    return float(np.median(seconds[1:]))
+
+
 def summary(out: list[RetimedStroke]) -> dict[str, float]:
     rec = [o.record for o in out]
     speeds = [v for r in rec for v in (r.v_start, r.v_end)]
@@ -203,6 +239,9 @@ def run(quick: bool = False, model_path: str | None = None, threads: int = THREA
             figures[f"without_limit_penalty_{key}"] = plain[key]
         figures["without_limit_penalty_c_traj_retimed_median"] = plain["c_traj_retimed_median"]
         figures["with_over_without_limit_penalty_time"] = t_batched / t_plain
+        floor = encoder_floor(model, batched, cfg) * 500 / N_STROKES
+        figures["encoder_floor_s_per_segment_at_500_iterations"] = floor
+        figures["target_0p5_s_over_encoder_floor"] = 0.5 / floor
         figures.update(compare_toppra(model, paths, batched, cfg.control_dt))
         figures["ours_over_toppra_compute_time"] = (
             figures["s_per_segment_batched"] / figures["toppra_s_per_segment"]

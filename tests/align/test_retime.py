@@ -16,9 +16,11 @@ from torch import Tensor
 from datafarm.align.retime import (
     DEFAULT_V_GRIP,
     RetimeConfig,
+    _limit_penalty_rows,
     arc_length_path,
     c_traj_of_frames,
     check_candidates,
+    executed_sample_count,
     frame_counts,
     frame_groups,
     frame_times,
@@ -256,6 +258,28 @@ def test_limit_penalty_of_a_batch_is_each_rows_own_penalty() -> None:
         g_theta, g_tau = torch.autograd.grad(alone.sum(), (theta, tau))
         torch.testing.assert_close(grad_theta[b], g_theta[b], rtol=1e-10, atol=1e-12)
         torch.testing.assert_close(grad_tau[b], g_tau[b], rtol=1e-10, atol=1e-12)
+
+
+def test_limit_penalty_screens_rows_under_the_margin_without_changing_anything() -> None:
+    """Rows that never reach the margin are only screened (no graph): the penalty and gradient
+    of a batch mixing fast and slow rows equal those of every row evaluated with the graph,
+    and the slow rows' are exactly zero."""
+    rng = np.random.default_rng(13)
+    path = arc_length_path([smooth_stroke(rng, 60, 0.8) for _ in range(6)])
+    theta = torch.tensor(rng.normal(0.0, 0.3, (6, 64)), requires_grad=True)
+    tau = torch.tensor([0.6, 20.0, 0.8, 30.0, 1.0, 25.0], dtype=torch.float64, requires_grad=True)
+    cfg = RetimeConfig()
+    screened = limit_penalty(theta, tau, path, cfg)
+    width = int(executed_sample_count(tau, cfg.control_dt).max())
+    full = _limit_penalty_rows(theta, tau, path, cfg, width)
+    slow = torch.tensor([False, True, False, True, False, True])
+    assert bool((full.detach()[~slow] > 0).all()) and bool((full.detach()[slow] == 0).all())
+    torch.testing.assert_close(screened, full, rtol=1e-12, atol=0.0)
+    g_screened = torch.autograd.grad(screened.sum(), (theta, tau))
+    g_full = torch.autograd.grad(full.sum(), (theta, tau))
+    for a, b in zip(g_screened, g_full, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
+    assert float(g_screened[0][slow].abs().max()) == 0.0 and float(g_screened[1][slow].abs().max()) == 0.0
 
 
 def test_spline_accelerations_are_the_cubic_splines_knot_accelerations() -> None:

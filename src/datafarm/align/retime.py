@@ -605,6 +605,16 @@ def _limit_penalty_rows(
     return (torch.relu(r_v - margin) ** 2).sum(-1) + (torch.relu(r_a - margin) ** 2).sum(-1)
 
 
+def _penalty_groups(n: Tensor, rows: Tensor) -> list[tuple[Tensor, int]]:
+    """`frame_groups` of the given rows (R,) int64 by executed sample count n (B,): (row indices, width)."""
+    groups = frame_groups(n[rows].cpu().numpy(), PENALTY_OVERHEAD_SAMPLES)
+    out = []
+    for g in groups:
+        index = rows[torch.as_tensor(g.rows, device=rows.device)]
+        out.append((index, int(n[index].max())))
+    return out
+
+
 def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: RetimeConfig) -> Tensor:
     """sum_k relu(r_k - margin)^2 over the control-rate samples of each row, r_k being the peak
     ratio over joints of |v| / v_max (finite differences) and of |a| / a_max of the executor's
@@ -614,17 +624,28 @@ def limit_penalty(theta: Tensor, tau: Tensor, path: ArcLengthPath, config: Retim
     samples is not).
 
     Rows are evaluated in groups of similar sample count (`frame_groups`), so that the short
-    strokes of a batch are not padded to the longest one.
+    strokes of a batch are not padded to the longest one. A first pass without autograd finds
+    the rows that reach the margin anywhere; only those are evaluated again with the graph.
+    The others' penalty and gradient are exactly zero, so the result is the same as evaluating
+    every row with the graph, at the cost of a forward pass (most candidates stay under the
+    margin for most iterations).
     """
     n = executed_sample_count(tau, config.control_dt)  # (B,)
-    groups = frame_groups(n.cpu().numpy(), PENALTY_OVERHEAD_SAMPLES)
-    parts = []
-    for g in groups:
-        index = torch.as_tensor(g.rows, device=tau.device)
-        width = int(n[index].max())
+    every = torch.arange(len(tau), device=tau.device)
+    active = torch.zeros(len(tau), dtype=torch.bool, device=tau.device)
+    with torch.no_grad():
+        for index, width in _penalty_groups(n, every):
+            r_v, r_a = limit_ratio_samples(theta[index], tau[index], path.rows(index), config, width)
+            active[index] = torch.maximum(r_v.amax(-1), r_a.amax(-1)) > config.limit_margin
+    out = torch.zeros(len(tau), dtype=tau.dtype, device=tau.device)
+    rows = torch.nonzero(active)[:, 0]
+    if len(rows) == 0:
+        return out
+    parts, order = [], []
+    for index, width in _penalty_groups(n, rows):
         parts.append(_limit_penalty_rows(theta[index], tau[index], path.rows(index), config, width))
-    order = torch.as_tensor(np.concatenate([g.rows for g in groups]), device=tau.device)
-    return torch.cat(parts)[torch.argsort(order)]
+        order.append(index)
+    return out.index_put((torch.cat(order),), torch.cat(parts))
 
 
 def initial_durations(length: Tensor, config: RetimeConfig) -> Tensor:
