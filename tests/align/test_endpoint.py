@@ -32,6 +32,7 @@ from datafarm.planning.tamp import (
     make_chooser,
     ordered_grasps,
     pick_place_configs,
+    placement_order,
 )
 from datafarm.reference.gmm import GaussianMixtureModel, GMMConfig, fit_gmm
 from datafarm.robot import HOME, fk
@@ -349,3 +350,45 @@ def test_aligned_grasps_are_tried_in_order_of_their_endpoints_summed_c_conf(
         itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, make_chooser(None), cfg, _Clock()), 4)
     )
     assert [pp.grasp_index for pp in raw] == order[:4]
+
+
+def test_aligned_placements_are_tried_in_order_of_their_pick_and_place_c_conf(
+    gmm: GaussianMixtureModel,
+) -> None:
+    """With an endpoint cost the sampler's first `rank_placements` joint placements are sorted
+    by the summed least c_conf of each object's pick and place over the preferred grasps (one
+    representative for both ends); the raw baseline keeps the sampler's order."""
+    from datafarm.planning.placements import joint_placements
+    from datafarm.planning.symbolic import plan_skeletons, problem_from_scene
+    from datafarm.tasks.scenes import sample_scene
+
+    cfg = PlannerConfig()
+    problem = problem_from_scene(sample_scene("tray", 7))
+    skeleton = plan_skeletons(problem, cfg.search)[0]
+    T_world_obj = joint_placements(problem, skeleton, cfg.placement, seed=0).T_world_obj
+    top = min(len(T_world_obj), cfg.rank_placements)
+    assert top >= 3
+    totals = np.zeros(top)
+    for a, (_, place) in enumerate(zip(skeleton[::2], skeleton[1::2], strict=True)):
+        grasps = grasps_for(CATALOG[place.obj], robot_spheres("open"), cfg.grasp)
+        grasps = grasps.subset(grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height)
+        order = grasp_order(grasps)
+        lead = [g for g in order if grasps.tilt[g] == grasps.tilt[order[0]]
+                and abs(grasps.T_obj_tcp[g, 0, 3]) == abs(grasps.T_obj_tcp[order[0], 0, 3])]  # fmt: skip
+        T_pick = torch.from_numpy(np.asarray(problem.poses[place.obj], dtype=np.float64))
+        for k in range(top):
+            best = np.inf
+            for g in lead:  # brute force, one grasp at a time
+                T_og = grasps.T_obj_tcp[g].double()
+                c = ik_candidates(torch.stack([T_pick @ T_og, T_world_obj[k, a].double() @ T_og]))
+                cc = torch.where(c.valid, gmm.c_conf(c.q), torch.inf)  # (2, 24)
+                for twin in (False, True):
+                    side = c.is_twin == twin
+                    best = min(best, float(cc[0][side].min()) + float(cc[1][side].min()))
+            totals[k] += best
+    assert np.isfinite(totals).all()
+    expected = [int(k) for k in np.argsort(totals, kind="stable")][: cfg.max_placements]
+    aligned = make_chooser(endpoint_cost(gmm))
+    assert placement_order(problem, skeleton, T_world_obj, aligned, cfg) == expected
+    assert expected != list(range(cfg.max_placements))  # this scene's ranking changes the order
+    assert placement_order(problem, skeleton, T_world_obj, make_chooser(None), cfg) == [0, 1, 2]

@@ -4,7 +4,9 @@
 returns a `TaskPlan` holding a `datafarm.sim.execute.TimedPlan`, or a `PlanFailure` naming why no
 plan was found. For each skeleton of the symbolic layer, shortest first:
 
-1. joint placements for every place action (`placements.joint_placements`), best first;
+1. joint placements for every place action (`placements.joint_placements`), best first (with
+   an endpoint cost, the first `rank_placements` are tried in order of their pick and place
+   endpoints' least summed cost, `placement_order`);
 2. for each pick/place pair, grasps of the object (`grasps.grasps_for`, filtered against the
    object itself and required to keep the TCP `min_tcp_height` above the support, because the
    2F-85's open pads reach ~2.0 cm and the open sphere set ~2.6 cm below the TCP), tried in a
@@ -137,7 +139,12 @@ class PlannerConfig:
         (`blend_corners`). rank_grasps: with an endpoint cost (the aligned modes), the first this
         many grasps of the preferred site (tilt and place on the body) that have IK are tried
         in order of their endpoints' summed cost (`ordered_grasps`); the raw baseline keeps the
-        fixed order.
+        fixed order. rank_placements: with an endpoint cost, the first this many joint placements
+        are tried in order of their pick and place endpoints' least summed cost
+        (`placement_order`); the raw baseline keeps the sampler's order. At max_placements (3)
+        the aligned planner tries the same placements as the raw one, reordered: ranking 6 was
+        tried, and on plate seed 1 it spent the 3 tries on placements whose place motions
+        collided and took a worse skeleton (3 of its 6 endpoints above the c_conf p99).
     """
 
     min_tcp_height: float = 0.027
@@ -158,6 +165,7 @@ class PlannerConfig:
     aligned_trajopt: TrajOptConfig = field(default_factory=lambda: TrajOptConfig(num_seeds=3, iterations=80))
     corner_radius: float = 0.05
     rank_grasps: int = 4
+    rank_placements: int = 3
     timing: TimingConfig = field(default_factory=TimingConfig)
     rrt: RRTConfig = field(default_factory=lambda: RRTConfig(time_limit=10.0))
 
@@ -168,7 +176,7 @@ class PlannerConfig:
             )
         if self.straight_waypoints < 3:
             raise ConfigError(f"PlannerConfig.straight_waypoints must be >= 3, got {self.straight_waypoints}")
-        for name in ("max_skeletons", "max_placements", "max_grasps", "rank_grasps"):
+        for name in ("max_skeletons", "max_placements", "max_grasps", "rank_grasps", "rank_placements"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"PlannerConfig.{name} must be >= 1, got {getattr(self, name)}")
         if not 0.005 <= self.object_cell <= 0.1:
@@ -861,12 +869,8 @@ def ordered_grasps(
     order = grasp_order(grasps)
     ranked: list[PickPlaceConfigs] = []
     rest = order
-
-    def site(g: int) -> tuple[float, float]:
-        return round(abs(float(grasps.tilt[g])), 6), round(abs(float(grasps.T_obj_tcp[g, 0, 3])), 6)
-
     if choose.cost is not None and order:
-        head = [g for g in order if site(g) == site(order[0])]
+        head = _site_head(grasps)
         done = 0
         for g in head:
             if len(ranked) >= cfg.rank_grasps:
@@ -889,6 +893,76 @@ def ordered_grasps(
             yield pp
 
 
+def _movable_grasps(problem: Problem, obj: str, cfg: PlannerConfig) -> GraspSet:
+    """The grasps of `obj` a pick may use: collision-filtered, TCP at least `min_tcp_height` high."""
+    grasps = grasps_for(problem.kind(obj), robot_spheres("open"), cfg.grasp)
+    return grasps.subset(grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height)
+
+
+def _site_head(grasps: GraspSet) -> list[int]:
+    """The grasps of the leading site class of `grasp_order` (its first grasp's tilt and distance
+    from the body's middle; they differ in TCP height): those `ordered_grasps` ranks first."""
+
+    def site(g: int) -> tuple[float, float]:
+        return round(abs(float(grasps.tilt[g])), 6), round(abs(float(grasps.T_obj_tcp[g, 0, 3])), 6)
+
+    order = grasp_order(grasps)
+    return [g for g in order if site(g) == site(order[0])] if order else []
+
+
+def pick_place_costs(
+    T_world_pick: np.ndarray,
+    T_world_obj: np.ndarray,
+    grasps: GraspSet,
+    head: list[int],
+    cost: CostFn,
+    cfg: PlannerConfig,
+) -> np.ndarray:
+    """Cheapest summed endpoint cost of picking an object at T_world_pick (4, 4) and placing it
+    at each of K poses T_world_obj (K, 4, 4) -> (K,): the minimum over the grasps `head` and
+    their two representatives (the pose or its pi-twin, one for both ends, as `_choose_pair`
+    keeps it) of the least cost of the (unrefined) IK candidates at the pick plus that at the
+    place; inf where no grasp has IK at both."""
+    T_og = grasps.T_obj_tcp[head].double()  # (G, 4, 4)
+    poses = torch.cat([torch.from_numpy(T_world_pick)[None], torch.from_numpy(T_world_obj)])  # (1 + K, 4, 4)
+    T = poses[:, None] @ T_og[None]  # (1 + K, G, 4, 4)
+    cands = ik_candidates(T.reshape(-1, 4, 4), with_twin=True, config=cfg.endpoint)
+    q = cands.q.reshape(-1, 7)
+    c = cost(q, torch.from_numpy(np.array(HOME)).to(q))  # q_current only orders non-finite costs
+    c = torch.where(cands.valid.reshape(-1), c, torch.inf).reshape(*T.shape[:2], 2, -1)
+    best = c.amin(-1)  # (1 + K, G, 2): per grasp and representative
+    return (best[0][None] + best[1:]).flatten(1).amin(1).double().numpy()
+
+
+def placement_order(
+    problem: Problem, skeleton: Skeleton, T_world_obj: Tensor, choose: EndpointChooser, cfg: PlannerConfig
+) -> list[int]:
+    """Indices of the joint placements T_world_obj (K, A, 4, 4) to try, at most `max_placements`.
+
+    Raw (no endpoint cost): the placement sampler's order (best spread first). With an endpoint
+    cost, the first `cfg.rank_placements` placements are sorted by the summed cost of their
+    pick and place endpoints (`pick_place_costs`, over the grasps `ordered_grasps` prefers, each
+    object picked where the scene has it): the place pose is the endpoint a placement decides,
+    and selecting among IK candidates alone cannot bring a pose whose every configuration is
+    atypical of the reference back inside it.
+    """
+    K = int(T_world_obj.shape[0])
+    if choose.cost is None or K <= 1:
+        return list(range(min(K, cfg.max_placements)))
+    top = min(K, cfg.rank_placements)
+    total = np.zeros(top)
+    pick_poses = {n: np.asarray(problem.poses[n], dtype=np.float64) for n in problem.objects}
+    for a, (_, place) in enumerate(_pairs(skeleton)):
+        grasps = _movable_grasps(problem, place.obj, cfg)
+        head = _site_head(grasps)
+        if not head:
+            continue
+        poses = T_world_obj[:top, a].double().numpy()  # (top, 4, 4)
+        total += pick_place_costs(pick_poses[place.obj], poses, grasps, head, choose.cost, cfg)
+    ranked = [int(k) for k in np.argsort(total, kind="stable")]
+    return (ranked + list(range(top, K)))[: cfg.max_placements]
+
+
 def _realise_pick_place(
     problem: Problem,
     st: _State,
@@ -902,10 +976,7 @@ def _realise_pick_place(
 ) -> None:
     """Append one pick-and-place to `st`, trying grasps in order; _MotionError if none works."""
     t0 = time.perf_counter()
-    kind = problem.kind(obj)
-    grasps = grasps_for(kind, robot_spheres("open"), cfg.grasp)
-    high = grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height
-    grasps = grasps.subset(high)
+    grasps = _movable_grasps(problem, obj, cfg)
     clock.add("grasp_ik", t0)
     tried, last = 0, _MotionError("no IK", f"pick({obj}): no grasp with IK for all six poses")
     for pp in ordered_grasps(st.poses[obj], T_place, grasps, st.q, choose, cfg, clock):
@@ -1021,7 +1092,10 @@ def plan_task(
         t0 = time.perf_counter()
         placements = joint_placements(problem, skeleton, cfg.placement, seed=cfg.seed)
         clock.add("placement", t0)
-        for k in range(min(len(placements), cfg.max_placements)):
+        t0 = time.perf_counter()
+        order = placement_order(problem, skeleton, placements.T_world_obj, choose, cfg)
+        clock.add("placement", t0)
+        for k in order:
             T_places = placements.T_world_obj[k].double().numpy()  # (A, 4, 4)
             try:
                 st = _realise_skeleton(
