@@ -19,9 +19,10 @@ c_traj before retiming.
    against the penalised run's, and the penalty's time cost as a ratio.
 3. The compute floor of the paper's settings: one c_traj forward + backward (the encoder
    alone: no time scaling, no limit penalty, no Adam) on a batch of 16 candidates per stroke,
-   each as long as that stroke's retimed result, times 500 iterations, per segment. No
-   retimer that runs the paper's 16 candidates for 500 iterations through this encoder can be
-   faster than this on the machine at hand; its ratio to the 0.5 s target says how far the
+   each as long as that stroke's retimed result, times 500 iterations, per segment. A
+   retimer that runs the paper's 16 candidates for 500 iterations through this encoder spends
+   about this long in the encoder alone on the machine at hand (an estimate: the candidates'
+   durations spread around the result's); its ratio to the 0.5 s target says how far the
    target is from what the hardware allows.
 4. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
    both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, their
