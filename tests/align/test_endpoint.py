@@ -28,6 +28,7 @@ from datafarm.planning.symbolic import pose_matrix
 from datafarm.planning.tamp import (
     PlannerConfig,
     _Clock,
+    _movable_grasps,
     grasp_order,
     make_chooser,
     ordered_grasps,
@@ -370,8 +371,7 @@ def test_aligned_placements_are_tried_in_order_of_their_pick_and_place_c_conf(
     assert top >= 3
     totals = np.zeros(top)
     for a, (_, place) in enumerate(zip(skeleton[::2], skeleton[1::2], strict=True)):
-        grasps = grasps_for(CATALOG[place.obj], robot_spheres("open"), cfg.grasp)
-        grasps = grasps.subset(grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height)
+        grasps = _movable_grasps(problem, place.obj, cfg)
         order = grasp_order(grasps)
         lead = [g for g in order if grasps.tilt[g] == grasps.tilt[order[0]]
                 and abs(grasps.T_obj_tcp[g, 0, 3]) == abs(grasps.T_obj_tcp[order[0], 0, 3])]  # fmt: skip

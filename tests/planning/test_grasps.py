@@ -13,6 +13,7 @@ from datafarm.planning.grasps import (
     GRIPPER_MAX_WIDTH,
     GraspConfig,
     filter_grasps,
+    finger_support_clearance,
     gripper_clearance,
     lift_poses,
     object_grasps,
@@ -20,7 +21,7 @@ from datafarm.planning.grasps import (
     world_tcp_poses,
 )
 from datafarm.planning.symbolic import pose_matrix
-from datafarm.robot.spheres import robot_spheres
+from datafarm.robot.spheres import finger_sweep, robot_spheres
 from datafarm.sim.objects import CATALOG
 
 MOVABLE = ("blue_elephant", "brown_plush", "pink_plush", "banana")
@@ -108,3 +109,51 @@ def test_filter_drops_grasps_whose_gripper_hits_the_head() -> None:
     assert torch.equal(kept.twin_index[kept.twin_index[linked]], torch.nonzero(linked)[:, 0])
     assert bool((gripper_clearance(kept, kind, spheres) >= 0).all())
     assert np.isfinite(clearance.numpy()).all()
+
+
+def _one_site(height: float, tilts_deg: tuple[float, ...]) -> GraspConfig:
+    """Grasps at the body's middle only, the TCP `height` above its axis."""
+    return GraspConfig(offsets=(0.0,), height_offsets=(height,), tilts_deg=tilts_deg)
+
+
+def test_finger_support_clearance_follows_the_closing_pads() -> None:
+    """Top-down, the lowest finger point is the pad tip at the first swept posture past the
+    grasp's width; tilting about the closing axis lowers one pad edge by its half-width x sin."""
+    sweep = finger_sweep()
+    tip_depth = sweep.vertices[..., 2].max(-1) - 0.13  # below the TCP (13 cm down the gripper z)
+    assert np.all(np.diff(sweep.opening) < 0)
+    assert sweep.opening[0] == pytest.approx(GRIPPER_MAX_WIDTH, abs=1e-3)
+    assert tip_depth[0] == pytest.approx(0.0197, abs=5e-4)  # station.PAD_TIP_DEPTH, open and deepest
+    assert tip_depth.max() == pytest.approx(0.0329, abs=5e-4)
+    g = object_grasps(CATALOG["pink_plush"], _one_site(0.0, (0.0, 20.0)))
+    width = float(g.width[0])
+    past = int(np.sum(sweep.opening >= width))  # the first posture at or past the width
+    h = g.T_obj_tcp[:, 2, 3].numpy()
+    clearance = finger_support_clearance(g).numpy()
+    top_down = g.tilt.numpy() == 0.0
+    np.testing.assert_allclose(clearance[top_down], h[top_down] - tip_depth[past], atol=1e-6)
+    tilt = math.radians(20.0)
+    lower = clearance[~top_down] - (h[~top_down] - tip_depth[past] * math.cos(tilt))
+    assert np.all(lower < -0.003)  # the pad's outer edge (x = +-1.1 cm) dips 3.8 mm more
+    # Raised by 1 cm, the same grasps clear the plane by 1 cm more.
+    g_up = object_grasps(CATALOG["pink_plush"], _one_site(0.01, (0.0, 20.0)))
+    np.testing.assert_allclose(finger_support_clearance(g_up).numpy(), clearance + 0.01, atol=1e-9)
+
+
+def test_every_movable_object_keeps_grasps_whose_closing_fingers_clear_the_table() -> None:
+    """The planner's grasp filter leaves grasps for every object, all clear of the support by the
+    margin; the low tilted plush grasp that drove a pad into the table in tray seed 4 is dropped."""
+    from datafarm.planning.symbolic import problem_from_scene
+    from datafarm.planning.tamp import PlannerConfig, _movable_grasps
+    from datafarm.tasks.scenes import sample_scene
+
+    cfg = PlannerConfig()
+    problems = [problem_from_scene(sample_scene(task, 0)) for task in ("sort", "tray")]
+    for name in MOVABLE:
+        problem = next(p for p in problems if name in p.poses)
+        kept = _movable_grasps(problem, name, cfg)
+        assert len(kept) >= 8, name
+        assert bool((finger_support_clearance(kept) >= cfg.finger_clearance).all())
+    g = object_grasps(CATALOG["pink_plush"], _one_site(0.0, (20.0,)))
+    assert float(g.T_obj_tcp[0, 2, 3]) >= cfg.min_tcp_height  # the old filter admitted it
+    assert float(finger_support_clearance(g)[0]) < 0.0

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 import math
 
+import mujoco
 import numpy as np
 import pytest
 import torch
 
+from datafarm.planning.grasps import GraspConfig, finger_support_clearance, object_grasps
 from datafarm.robot import HOME, ik
 from datafarm.sim.control import Controller, gripper_position
+from datafarm.sim.execute import ExecutionConfig
 from datafarm.sim.objects import CATALOG, Banana, ObjectKind, PlushToy, RoundContainer, Tray
 from datafarm.sim.station import PAD_LENGTH, ObjectPlacement, Station, pad_tip_depth
 
@@ -148,3 +151,54 @@ def test_gripper_lifts_object(name: str) -> None:
     ctl.hold(q_above, 0.5)
     T_tcp_obj_later = np.linalg.inv(station.T_world_tcp()) @ station.T_world_object(name)
     assert np.linalg.norm(T_tcp_obj_later[:3, 3] - T_tcp_obj[:3, 3]) < 0.005
+
+
+def _pads_on_table(station: Station) -> tuple[float, float]:
+    """Normal force (N) of the pads' contacts with the table, and the pad boxes' lowest z (m)."""
+    m, d = station.model, station.data
+    table, pads = m.geom("table").id, {m.body("left_pad").id, m.body("right_pad").id}
+    force, f6 = 0.0, np.zeros(6)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        if table in (c.geom1, c.geom2) and {m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]} & pads:
+            mujoco.mj_contactForce(m, d, i, f6)
+            force += f6[0]
+    corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=float)
+    z = min(
+        float((d.geom_xpos[g] + (corners * m.geom_size[g]) @ d.geom_xmat[g].reshape(3, 3).T)[:, 2].min())
+        for g in (m.geom(f"{side}_pad{k}").id for side in ("left", "right") for k in (1, 2))
+    )
+    return force, z
+
+
+@pytest.mark.slow
+def test_finger_support_clearance_predicts_the_pads_closing_on_the_table() -> None:
+    """Closing on the pink plush at a -20 degree tilt: with the TCP on the body axis the planner's
+    finger check says the pads go 1.9 mm through the table, and closing presses them into it
+    harder than the executor allows; 1.5 cm higher it says 1.3 cm, and the pads stop there."""
+    torch.set_num_threads(1)
+    results = []
+    for dz in (0.0, 0.015):
+        config = GraspConfig(offsets=(0.0,), height_offsets=(dz,), tilts_deg=(-20.0,))
+        grasp = object_grasps(CATALOG["pink_plush"], config)
+        predicted = float(finger_support_clearance(grasp)[0])
+        station = Station([ObjectPlacement.on_table("pink_plush", *PLACEMENTS["pink_plush"])])
+        ctl = Controller(station)
+        ctl.hold(HOME, 0.5)
+        T_grasp = station.T_world_object("pink_plush") @ grasp.T_obj_tcp[0].numpy()
+        T_pre = T_grasp.copy()
+        T_pre[:3, 3] -= 0.10 * T_grasp[:3, 2]  # back along the approach axis
+        q_grasp = nearest_ik(T_grasp, HOME)
+        ctl.move_to(nearest_ik(T_pre, q_grasp), 1.5)
+        ctl.move_to(q_grasp, 1.0, settle=0.3)
+        ctl.set_gripper(1.0)
+        force, z_min = 0.0, np.inf
+        for _ in range(ctl.steps_for(0.8)):
+            ctl.step(q_grasp)
+            f, z = _pads_on_table(station)
+            force, z_min = max(force, f), min(z_min, z)
+        results.append((predicted, force, z_min))
+    (bad, bad_force, _), (good, good_force, good_z) = results
+    assert bad < 0.0 and bad_force > ExecutionConfig().table_force_max
+    assert good > 0.01 and good_force == 0.0
+    assert good_z == pytest.approx(good, abs=0.002)  # the prediction is the pads' real height

@@ -38,7 +38,7 @@ from datafarm.errors import ConfigError, InputError
 from datafarm.planning.geometry import Primitives, make_primitives, point_distances
 from datafarm.robot.kinematics import chain_arrays
 from datafarm.robot.model import GRIPPER_BODY
-from datafarm.robot.spheres import RobotSpheres
+from datafarm.robot.spheres import FingerSweep, RobotSpheres, finger_sweep
 from datafarm.sim.objects import Banana, ObjectKind, PlushToy, Primitive
 
 GRIPPER_MAX_WIDTH = 0.085  # Robotiq 2F-85 stroke, m
@@ -59,7 +59,9 @@ class GraspConfig:
     """
 
     offsets: tuple[float, ...] = (-0.02, -0.01, 0.0, 0.01)
-    height_offsets: tuple[float, ...] = (0.0, 0.008, 0.015)
+    # The banana (radius 1.8 cm) needs the 2.2 cm row: below it its closing pads come within
+    # 3 mm of the table (`finger_support_clearance`, the planner's finger_clearance).
+    height_offsets: tuple[float, ...] = (0.0, 0.008, 0.015, 0.022)
     tilts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -30.0, 30.0, -40.0, 40.0)
     open_margin: float = 0.02
     pregrasp_offset: float = 0.10
@@ -325,6 +327,28 @@ def gripper_clearance(
     prims = object_primitives(kind, support_plane=support_plane, skip=held_primitives(kind))
     d = point_distances(c_obj, prims) - r[:, None]  # (G, S, P)
     return d.amin(dim=(-1, -2))
+
+
+def finger_support_clearance(grasps: GraspSet, sweep: FingerSweep | None = None) -> Tensor:
+    """Height (G,) of the fingers' lowest point above the object's support plane (object z = 0)
+    while the gripper closes at each grasp, metres (negative: through the plane).
+
+    The postures counted run from fully open to the grasp's closing width, plus the first one
+    past it (a plush toy squashes, so the fingers close a little beyond its width). The 2F-85's
+    fingertips travel on an arc: closed they reach 1.3 cm deeper below the TCP than open, so a
+    grasp whose open fingers clear the table can still drive the pads into it as they close
+    (tray seed 4, raw: the left pad hit the table at 32 N closing on the pink plush, TCP 2.9 cm
+    up at a 20 degree tilt). The same check covers the release: the fingers only rise as they open.
+    """
+    sw = sweep or finger_sweep()
+    T_tcp_gripper = np.linalg.inv(chain_arrays().T_gripper_tcp)
+    v_tcp = torch.from_numpy(sw.vertices @ T_tcp_gripper[:3, :3].T + T_tcp_gripper[:3, 3])  # (P, V, 3)
+    T = grasps.T_obj_tcp
+    z_obj = torch.einsum("gj,pvj->gpv", T[:, 2, :3], v_tcp).amin(-1) + T[:, 2, 3:4]  # (G, P)
+    opening = torch.tensor(sw.opening)
+    counted = (opening[None, :] >= grasps.width[:, None]).sum(-1) + 1  # postures open .. width, + 1
+    upto = torch.arange(len(opening))[None, :] < counted[:, None]  # (G, P)
+    return torch.where(upto, z_obj, torch.inf).amin(-1)
 
 
 def filter_grasps(grasps: GraspSet, kind: ObjectKind, spheres: RobotSpheres, margin: float = 0.0) -> GraspSet:

@@ -9,7 +9,8 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    endpoints' least summed cost, `placement_order`);
 2. for each pick/place pair, grasps of the object (`grasps.grasps_for`, filtered against the
    object itself and required to keep the TCP `min_tcp_height` above the support, because the
-   2F-85's open pads reach ~2.0 cm and the open sphere set ~2.6 cm below the TCP), tried in a
+   2F-85's open pads reach ~2.0 cm and the open sphere set ~2.6 cm below the TCP, and the
+   closing fingers `finger_clearance` above it: closed, the pads reach 3.3 cm), tried in a
    fixed preference order (top-down first, then by tilt, then nearest the body's middle; with an
    endpoint cost the preferred site's grasps, which differ in height, are ranked by it first,
    `ordered_grasps`);
@@ -78,6 +79,7 @@ from datafarm.planning.geometry import Primitives, make_primitives, table_halfsp
 from datafarm.planning.grasps import (
     GraspConfig,
     GraspSet,
+    finger_support_clearance,
     grasps_for,
     lift_poses,
     object_primitives,
@@ -126,10 +128,14 @@ class PlannerConfig:
     """Settings of `plan_task` (metres, seconds).
 
     min_tcp_height: smallest TCP height above the support at grasp and release (the open 2F-85
-        sphere set reaches 2.6 cm below the TCP). straight_waypoints: waypoints of a straight-line
-        segment before timing. max_skeletons / max_placements / max_grasps: how many of each are
-        tried before giving up (per skeleton / per pick). object_cell: cell size of the spheres that
-        cover a held object's bounding box. close_settle / open_settle: gripper step durations.
+        sphere set reaches 2.6 cm below the TCP). finger_clearance: smallest height of the
+        fingers above the support while they close at a grasp (`grasps.finger_support_clearance`;
+        the margin `tests/sim/test_grasp.py` grasps every object with); it binds before
+        min_tcp_height, since closed pads reach 3.3 cm below the TCP. straight_waypoints:
+        waypoints of a straight-line segment before timing. max_skeletons / max_placements /
+        max_grasps: how many of each are tried before giving up (per skeleton / per pick).
+        object_cell: cell size of the spheres that cover a held object's bounding box.
+        close_settle / open_settle: gripper step durations.
         path_weight: the weight of `plan_task`'s extra path cost in the trajectory optimiser's
         objective (the alignment stage sets it to lambda_path). aligned_trajopt: the optimiser's
         settings for the first, aligned try of a free segment (the same objective and weights as
@@ -148,6 +154,7 @@ class PlannerConfig:
     """
 
     min_tcp_height: float = 0.027
+    finger_clearance: float = 0.003
     straight_waypoints: int = 16
     max_skeletons: int = 3
     max_placements: int = 3
@@ -173,6 +180,10 @@ class PlannerConfig:
         if not 0.0 <= self.min_tcp_height <= 0.2:
             raise ConfigError(
                 f"PlannerConfig.min_tcp_height must be in [0, 0.2] m, got {self.min_tcp_height}"
+            )
+        if not -0.05 <= self.finger_clearance <= 0.05:
+            raise ConfigError(
+                f"PlannerConfig.finger_clearance must be in [-0.05, 0.05] m, got {self.finger_clearance}"
             )
         if self.straight_waypoints < 3:
             raise ConfigError(f"PlannerConfig.straight_waypoints must be >= 3, got {self.straight_waypoints}")
@@ -894,9 +905,11 @@ def ordered_grasps(
 
 
 def _movable_grasps(problem: Problem, obj: str, cfg: PlannerConfig) -> GraspSet:
-    """The grasps of `obj` a pick may use: collision-filtered, TCP at least `min_tcp_height` high."""
+    """The grasps of `obj` a pick may use: collision-filtered, TCP at least `min_tcp_height` high,
+    the closing fingers at least `finger_clearance` above the support."""
     grasps = grasps_for(problem.kind(obj), robot_spheres("open"), cfg.grasp)
-    return grasps.subset(grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height)
+    high = grasps.T_obj_tcp[:, 2, 3] >= cfg.min_tcp_height
+    return grasps.subset(high & (finger_support_clearance(grasps) >= cfg.finger_clearance))
 
 
 def _site_head(grasps: GraspSet) -> list[int]:

@@ -308,6 +308,43 @@ def _convex_pieces(gripper: GripperSpan, openings: int) -> list[Piece]:
     return pieces
 
 
+# ---------------------------------------------------------------- the fingers as they close
+
+PAD_GEOMS = ("left_pad1", "right_pad1")  # the pads' contact boxes: their inner faces bound the opening
+
+
+@dataclass(frozen=True, eq=False)
+class FingerSweep:
+    """The 2F-85's moving fingers at P postures from fully open to fully closed (float64, read-only).
+
+    opening: (P,) gap between the pad faces (m), open first; vertices: (P, V, 3) the convex-hull
+    vertices of every finger collision geom (pads, followers, the linkage) in the gripper body's
+    frame, the same V points in every posture (each geom is rigid: only its pose changes).
+    """
+
+    opening: np.ndarray
+    vertices: np.ndarray
+
+
+@lru_cache(maxsize=2)
+def finger_sweep(postures: int = 11) -> FingerSweep:
+    """The finger geometry at `postures` evenly spaced gripper commands (MuJoCo solves the
+    linkage, `gripper_postures`); ~1 s, computed once per process. A convex geom's lowest point
+    over a plane is one of its hull vertices, so the vertices are all a support check needs."""
+    model = _model()
+    groups = _body_group(model)
+    snapshots = [_geom_vertices_in_groups(model, q) for q in gripper_postures(model, postures)]
+    moving = ("linkage", "fingertip")
+    fingers = [g for g in snapshots[0] if _part_of(model, groups, int(model.geom_bodyid[g])) in moving]
+    hull = {g: ConvexHull(snapshots[0][g]).vertices for g in fingers}
+    vertices = np.stack([np.concatenate([snap[g][hull[g]] for g in fingers]) for snap in snapshots])
+    pads = [model.geom(name).id for name in PAD_GEOMS]
+    opening = np.array([sum(float(np.abs(snap[g][:, 1]).min()) for g in pads) for snap in snapshots])
+    for a in (opening, vertices):
+        a.setflags(write=False)
+    return FingerSweep(opening, vertices)
+
+
 # ---------------------------------------------------------------- covering the surface
 
 
