@@ -152,7 +152,7 @@ def test_every_movable_object_keeps_grasps_whose_closing_fingers_clear_the_table
     for name in MOVABLE:
         problem = next(p for p in problems if name in p.poses)
         kept = _movable_grasps(problem, name, cfg)
-        assert len(kept) >= 8, name
+        assert len(kept) >= 16, name  # the banana keeps 24, the toys 52-83
         assert bool((finger_support_clearance(kept) >= cfg.finger_clearance).all())
     g = object_grasps(CATALOG["pink_plush"], _one_site(0.0, (20.0,)))
     assert float(g.T_obj_tcp[0, 2, 3]) >= cfg.min_tcp_height  # the old filter admitted it

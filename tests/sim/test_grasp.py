@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from datafarm.planning.grasps import GraspConfig, finger_support_clearance, object_grasps
+from datafarm.planning.tamp import PlannerConfig
 from datafarm.robot import HOME, ik
 from datafarm.sim.control import Controller, gripper_position
 from datafarm.sim.execute import ExecutionConfig
@@ -172,33 +173,41 @@ def _pads_on_table(station: Station) -> tuple[float, float]:
 
 
 @pytest.mark.slow
-def test_finger_support_clearance_predicts_the_pads_closing_on_the_table() -> None:
-    """Closing on the pink plush at a -20 degree tilt: with the TCP on the body axis the planner's
-    finger check says the pads go 1.9 mm through the table, and closing presses them into it
-    harder than the executor allows; 1.5 cm higher it says 1.3 cm, and the pads stop there."""
+@pytest.mark.parametrize(
+    ("name", "height", "tilt_deg", "through"),
+    [
+        ("pink_plush", 0.0, -20.0, True),  # predicted 1.9 mm through the table
+        ("pink_plush", 0.015, -20.0, False),  # 1.3 cm clear
+        ("banana", 0.015, 0.0, False),  # 1.4 mm clear: the banana's highest row
+        ("banana", 0.008, 0.0, True),  # 5.6 mm through
+    ],
+)
+def test_finger_support_clearance_predicts_the_pads_closing_on_the_table(
+    name: str, height: float, tilt_deg: float, through: bool
+) -> None:
+    """Closing at a grasp the planner's finger check puts through the table presses the pads into
+    it harder than the executor allows; at one it puts clear, the pads stop where it says."""
     torch.set_num_threads(1)
-    results = []
-    for dz in (0.0, 0.015):
-        config = GraspConfig(offsets=(0.0,), height_offsets=(dz,), tilts_deg=(-20.0,))
-        grasp = object_grasps(CATALOG["pink_plush"], config)
-        predicted = float(finger_support_clearance(grasp)[0])
-        station = Station([ObjectPlacement.on_table("pink_plush", *PLACEMENTS["pink_plush"])])
-        ctl = Controller(station)
-        ctl.hold(HOME, 0.5)
-        T_grasp = station.T_world_object("pink_plush") @ grasp.T_obj_tcp[0].numpy()
-        T_pre = T_grasp.copy()
-        T_pre[:3, 3] -= 0.10 * T_grasp[:3, 2]  # back along the approach axis
-        q_grasp = nearest_ik(T_grasp, HOME)
-        ctl.move_to(nearest_ik(T_pre, q_grasp), 1.5)
-        ctl.move_to(q_grasp, 1.0, settle=0.3)
-        ctl.set_gripper(1.0)
-        force, z_min = 0.0, np.inf
-        for _ in range(ctl.steps_for(0.8)):
-            ctl.step(q_grasp)
-            f, z = _pads_on_table(station)
-            force, z_min = max(force, f), min(z_min, z)
-        results.append((predicted, force, z_min))
-    (bad, bad_force, _), (good, good_force, good_z) = results
-    assert bad < 0.0 and bad_force > ExecutionConfig().table_force_max
-    assert good > 0.01 and good_force == 0.0
-    assert good_z == pytest.approx(good, abs=0.002)  # the prediction is the pads' real height
+    config = GraspConfig(offsets=(0.0,), height_offsets=(height,), tilts_deg=(tilt_deg,))
+    grasp = object_grasps(CATALOG[name], config)
+    predicted = float(finger_support_clearance(grasp)[0])
+    station = Station([ObjectPlacement.on_table(name, *PLACEMENTS[name])])
+    ctl = Controller(station)
+    ctl.hold(HOME, 0.5)
+    T_grasp = station.T_world_object(name) @ grasp.T_obj_tcp[0].numpy()
+    T_pre = T_grasp.copy()
+    T_pre[:3, 3] -= 0.10 * T_grasp[:3, 2]  # back along the approach axis
+    q_grasp = nearest_ik(T_grasp, HOME)
+    ctl.move_to(nearest_ik(T_pre, q_grasp), 1.5)
+    ctl.move_to(q_grasp, 1.0, settle=0.3)
+    ctl.set_gripper(1.0)
+    force, z_min = 0.0, np.inf
+    for _ in range(ctl.steps_for(0.8)):
+        ctl.step(q_grasp)
+        f, z = _pads_on_table(station)
+        force, z_min = max(force, f), min(z_min, z)
+    if through:
+        assert predicted < 0.0 and force > ExecutionConfig().table_force_max
+    else:
+        assert predicted > PlannerConfig().finger_clearance and force == 0.0
+        assert z_min == pytest.approx(predicted, abs=0.001)  # the prediction is the pads' real height

@@ -59,9 +59,7 @@ class GraspConfig:
     """
 
     offsets: tuple[float, ...] = (-0.02, -0.01, 0.0, 0.01)
-    # The banana (radius 1.8 cm) needs the 2.2 cm row: below it its closing pads come within
-    # 3 mm of the table (`finger_support_clearance`, the planner's finger_clearance).
-    height_offsets: tuple[float, ...] = (0.0, 0.008, 0.015, 0.022)
+    height_offsets: tuple[float, ...] = (0.0, 0.008, 0.015)
     tilts_deg: tuple[float, ...] = (0.0, -20.0, 20.0, -30.0, 30.0, -40.0, 40.0)
     open_margin: float = 0.02
     pregrasp_offset: float = 0.10

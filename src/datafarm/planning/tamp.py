@@ -129,9 +129,11 @@ class PlannerConfig:
 
     min_tcp_height: smallest TCP height above the support at grasp and release (the open 2F-85
         sphere set reaches 2.6 cm below the TCP). finger_clearance: smallest height of the
-        fingers above the support while they close at a grasp (`grasps.finger_support_clearance`;
-        the margin `tests/sim/test_grasp.py` grasps every object with); it binds before
-        min_tcp_height, since closed pads reach 3.3 cm below the TCP. straight_waypoints:
+        fingers above the support while they close at a grasp (`grasps.finger_support_clearance`,
+        which the pads' simulated lowest point never undercut by more than 0.4 mm over eight
+        banana and plush grasps that cleared the table; the banana's highest row clears it by
+        1.4-1.7 mm, so 3 mm would leave it no grasp). It binds before min_tcp_height: closed
+        pads reach 3.3 cm below the TCP. straight_waypoints:
         waypoints of a straight-line segment before timing. max_skeletons / max_placements /
         max_grasps: how many of each are tried before giving up (per skeleton / per pick).
         object_cell: cell size of the spheres that cover a held object's bounding box.
@@ -154,7 +156,7 @@ class PlannerConfig:
     """
 
     min_tcp_height: float = 0.027
-    finger_clearance: float = 0.003
+    finger_clearance: float = 0.001
     straight_waypoints: int = 16
     max_skeletons: int = 3
     max_placements: int = 3
