@@ -21,6 +21,7 @@ from datafarm.planning.grasps import (
     world_tcp_poses,
 )
 from datafarm.planning.symbolic import pose_matrix
+from datafarm.robot.kinematics import chain_arrays
 from datafarm.robot.spheres import finger_sweep, robot_spheres
 from datafarm.sim.objects import CATALOG
 
@@ -120,7 +121,7 @@ def test_finger_support_clearance_follows_the_closing_pads() -> None:
     """Top-down, the lowest finger point is the pad tip at the first swept posture past the
     grasp's width; tilting about the closing axis lowers one pad edge by its half-width x sin."""
     sweep = finger_sweep()
-    tip_depth = sweep.vertices[..., 2].max(-1) - 0.13  # below the TCP (13 cm down the gripper z)
+    tip_depth = sweep.vertices[..., 2].max(-1) - chain_arrays().T_gripper_tcp[2, 3]  # below the TCP
     assert np.all(np.diff(sweep.opening) < 0)
     assert sweep.opening[0] == pytest.approx(GRIPPER_MAX_WIDTH, abs=1e-3)
     assert tip_depth[0] == pytest.approx(0.0197, abs=5e-4)  # station.PAD_TIP_DEPTH, open and deepest

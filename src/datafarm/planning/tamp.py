@@ -133,8 +133,8 @@ class PlannerConfig:
         which the pads' simulated lowest point never undercut by more than 0.4 mm over eight
         banana and plush grasps that cleared the table; the banana's highest row clears it by
         1.4-1.7 mm, so 3 mm would leave it no grasp). It binds before min_tcp_height: closed
-        pads reach 3.3 cm below the TCP. straight_waypoints:
-        waypoints of a straight-line segment before timing. max_skeletons / max_placements /
+        pads reach 3.3 cm below the TCP. straight_waypoints: waypoints of a straight-line
+        segment before timing. max_skeletons / max_placements /
         max_grasps: how many of each are tried before giving up (per skeleton / per pick).
         object_cell: cell size of the spheres that cover a held object's bounding box.
         close_settle / open_settle: gripper step durations.
