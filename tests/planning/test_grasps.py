@@ -121,10 +121,10 @@ def test_finger_support_clearance_follows_the_closing_pads() -> None:
     """Top-down, the lowest finger point is the pad tip at the first swept posture past the
     grasp's width; tilting about the closing axis lowers one pad edge by its half-width x sin."""
     sweep = finger_sweep()
-    tip_depth = sweep.vertices[..., 2].max(-1) - chain_arrays().T_gripper_tcp[2, 3]  # below the TCP
+    tip_depth = sweep.tip_depth(chain_arrays().T_gripper_tcp)  # below the TCP
     assert np.all(np.diff(sweep.opening) < 0)
     assert sweep.opening[0] == pytest.approx(GRIPPER_MAX_WIDTH, abs=1e-3)
-    assert tip_depth[0] == pytest.approx(0.0197, abs=5e-4)  # station.PAD_TIP_DEPTH, open and deepest
+    assert tip_depth[0] == pytest.approx(0.0197, abs=5e-4)  # open: the shallowest
     assert tip_depth.max() == pytest.approx(0.0329, abs=5e-4)
     g = object_grasps(CATALOG["pink_plush"], _one_site(0.0, (0.0, 20.0)))
     width = float(g.width[0])

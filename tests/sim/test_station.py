@@ -20,10 +20,10 @@ from datafarm.sim.objects import CATALOG, get_kind
 from datafarm.sim.render import CameraRenderer, save_png, station_views, tile
 from datafarm.sim.station import (
     CAMERAS,
-    FINGER_OPENING,
     ObjectPlacement,
     Station,
     build_station,
+    max_finger_opening,
     pad_tip_depth,
 )
 from datafarm.tasks.scenes import TASKS, sample_scene
@@ -206,8 +206,8 @@ def test_gripper_command_and_reading() -> None:
     np.testing.assert_allclose(readings, [0.0, 0.5, 1.0, 0.0], atol=0.02)
 
 
-def test_finger_geometry_table_matches_model() -> None:
-    """pad_tip_depth() agrees with the pads' real position at several finger openings."""
+def test_pad_tip_depth_matches_the_simulated_pads() -> None:
+    """pad_tip_depth() agrees with the pads' simulated position at several finger openings."""
     station = Station()
     ctl = Controller(station)
     m, d = station.model, station.data
@@ -223,8 +223,10 @@ def test_finger_geometry_table_matches_model() -> None:
             ys.append(np.abs(local[:, 1]).min())
             zs.append(local[:, 2].max())
         opening = float(sum(ys))
-        assert opening <= FINGER_OPENING[0] + 1e-3
-        assert pad_tip_depth(min(opening, FINGER_OPENING[0])) == pytest.approx(max(zs), abs=5e-4)
+        assert opening <= max_finger_opening() + 1e-3
+        assert pad_tip_depth(min(opening, max_finger_opening())) == pytest.approx(max(zs), abs=5e-4)
+    assert pad_tip_depth(max_finger_opening()) == pytest.approx(0.0197, abs=5e-4)  # open: shallowest
+    assert pad_tip_depth(0.0) - pad_tip_depth(max_finger_opening()) == pytest.approx(0.013, abs=1e-3)
 
 
 def test_bad_input() -> None:

@@ -325,6 +325,12 @@ class FingerSweep:
     opening: np.ndarray
     vertices: np.ndarray
 
+    def tip_depth(self, T_gripper_tcp: np.ndarray) -> np.ndarray:
+        """How far (m) the fingers reach past the TCP along its approach axis (z) at each posture,
+        (P,), for the TCP at `T_gripper_tcp` (4, 4) in the gripper frame: the pad tips."""
+        z_tcp = T_gripper_tcp[:3, 2]  # the approach axis in the gripper frame
+        return (self.vertices @ z_tcp).max(-1) - T_gripper_tcp[:3, 3] @ z_tcp
+
 
 @lru_cache(maxsize=2)
 def finger_sweep(postures: int = 11) -> FingerSweep:

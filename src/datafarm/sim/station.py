@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from datafarm.errors import InputError
+from datafarm.robot.kinematics import chain_arrays
 from datafarm.robot.limits import HOME
 from datafarm.robot.model import (
     GRIPPER_BODY,
@@ -37,6 +38,7 @@ from datafarm.robot.model import (
     arm_qpos_indices,
     robot_spec,
 )
+from datafarm.robot.spheres import finger_sweep
 from datafarm.sim.objects import Quat, Vec3, add_object, get_kind
 
 EXTERIOR_1 = "exterior_1_left"
@@ -58,20 +60,26 @@ WORKSPACE_TARGET: Vec3 = (0.48, 0.0, 0.15)
 FRICTION_CONE = mujoco.mjtCone.mjCONE_ELLIPTIC
 IMPRATIO = 10.0
 
-# Finger geometry, measured on the model (tests/sim/test_station.py measures it again): the
-# opening between the pad faces (m) and how far the pad tips reach below the TCP along the
-# approach axis (m). The 2F-85 fingertips travel on an arc, so they reach 13 mm deeper when
-# closed than when open: a grasp must keep the tips off the table at its closing width.
-FINGER_OPENING = (0.085, 0.0776, 0.0696, 0.0612, 0.0526, 0.0436, 0.0344, 0.0250, 0.0156, 0.0060, 0.0)
-PAD_TIP_DEPTH = (0.0197, 0.0224, 0.0249, 0.0271, 0.0289, 0.0304, 0.0316, 0.0324, 0.0328, 0.0329, 0.0326)
 PAD_LENGTH = 0.0375  # along the approach axis
 
 
+def max_finger_opening() -> float:
+    """The gap (m) between the pad faces of the fully open 2F-85 (`finger_sweep`)."""
+    return float(finger_sweep().opening[0])
+
+
 def pad_tip_depth(opening: float) -> float:
-    """How far (m) the pad tips reach below the TCP along the approach axis at finger `opening` (m)."""
-    if not 0.0 <= opening <= FINGER_OPENING[0] + 1e-9:
-        raise InputError(f"finger opening must be in [0, {FINGER_OPENING[0]}] m, got {opening}")
-    return float(np.interp(opening, FINGER_OPENING[::-1], PAD_TIP_DEPTH[::-1]))
+    """How far (m) the pad tips reach below the TCP along the approach axis at finger `opening` (m).
+
+    Interpolated over `finger_sweep`'s postures, which MuJoCo's linkage solve gives (about 1 s,
+    once per process). The 2F-85 fingertips travel on an arc, so they reach 13 mm deeper closed
+    than open: a grasp must keep the tips off the table at its closing width.
+    """
+    sweep = finger_sweep()
+    if not 0.0 <= opening <= sweep.opening[0] + 1e-9:
+        raise InputError(f"finger opening must be in [0, {sweep.opening[0]:.4f}] m, got {opening}")
+    depth = sweep.tip_depth(chain_arrays().T_gripper_tcp)  # (P,), open first
+    return float(np.interp(opening, sweep.opening[::-1], depth[::-1]))
 
 
 @dataclass(frozen=True)
