@@ -7,19 +7,25 @@ import pytest
 import torch
 
 from datafarm.errors import ConfigError
+from datafarm.planning.feasibility import check_trajectory
 from datafarm.planning.grasps import grasps_for
 from datafarm.planning.symbolic import TABLE, problem_from_scene
 from datafarm.planning.tamp import (
     PlanFailure,
     PlannerConfig,
+    SegmentSpec,
     TaskPlan,
+    endpoint_collision,
     grasp_order,
     make_chooser,
     plan_task,
     scene_geometry,
     straight_line,
 )
+from datafarm.planning.timing import TimingConfig, time_scale
+from datafarm.robot.kinematics import fk
 from datafarm.robot.limits import HOME
+from datafarm.robot.spheres import robot_spheres
 from datafarm.sim.execute import ArmSegment, GripperStep
 from datafarm.sim.objects import get_kind
 from datafarm.tasks.scenes import sample_scene
@@ -44,6 +50,32 @@ def test_scene_geometry_owners_match_columns() -> None:
     assert partial.prims.num == full.prims.num - n_banana - 1
     # The mask selects exactly the owner's columns; a point inside the banana's first column is inside.
     assert int(full.mask({"banana"}).sum()) == n_banana
+
+
+def test_endpoint_collision_names_the_segment_end_its_check_would_fail() -> None:
+    """A segment whose goal puts the fingers inside a toy is found without planning it, named at
+    its goal (its timed straight line fails the segment check too); reversed, at its start; with
+    the toy where the scene has it, every endpoint is clear."""
+    problem = problem_from_scene(sample_scene("plate", 1))
+    poses = {n: np.asarray(problem.poses[n], dtype=np.float64) for n in problem.objects}
+    toy = problem.movable[0]
+    q_home = torch.tensor(HOME, dtype=torch.float64)
+    q_goal = q_home + torch.tensor([0.3, 0.2, 0.0, 0.1, 0.0, 0.0, 0.0], dtype=torch.float64)
+    T_toy = np.eye(4)
+    T_toy[:3, 3] = fk(q_goal).numpy()[:3, 3] - np.array([0.0, 0.0, 0.03])  # toy base 3 cm under the TCP
+    in_hand = scene_geometry(problem, poses | {toy: T_toy}, set())
+    clear = scene_geometry(problem, poses, set())
+    spheres = robot_spheres("open")
+    close = GripperStep(1.0, 0.8, "close")
+    found = endpoint_collision([SegmentSpec("move", q_home, q_goal, in_hand, spheres), close])
+    assert found is not None and found.startswith("segment 'move' goal: scene_collision")
+    found = endpoint_collision([close, SegmentSpec("back", q_goal, q_home, in_hand, spheres)])
+    assert found is not None and found.startswith("segment 'back' start: scene_collision")
+    assert endpoint_collision([SegmentSpec("move", q_home, q_goal, clear, spheres), close]) is None
+    timed = time_scale(straight_line(q_home, q_goal, 20), TimingConfig())
+    report = check_trajectory(timed.q, timed.t, in_hand.prims, spheres=spheres)
+    assert not report.feasible and report.violation is not None
+    assert report.violation.kind == "scene_collision"
 
 
 def test_grasp_order_is_top_down_first_and_one_per_twin_pair() -> None:

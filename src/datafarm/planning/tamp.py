@@ -35,7 +35,9 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    fine-resolution check (`feasibility.check_trajectory`: position, velocity and acceleration
    limits, robot vs scene, self, held object vs scene and arm) of the *timed* trajectory before
    it is accepted. A segment that fails is a motion failure for that grasp; the next grasp, then
-   the next placement, then the next skeleton is tried.
+   the next placement, then the next skeleton is tried. Before any segment of a grasp is
+   planned, every segment's endpoints are checked (`endpoint_collision`); a grasp whose
+   endpoint collides is skipped without counting toward `max_grasps`.
 
 Collision sets per segment (`robot_spheres`): "open" for empty-hand transit and the approach;
 "any" (every opening) while holding or opening/closing. The grasped (or just placed) object is
@@ -74,7 +76,13 @@ from datafarm.planning.endpoints import (
     raw_choice,
     twin_pose,
 )
-from datafarm.planning.feasibility import AttachedObject, FeasibilityReport, attached_box, check_trajectory
+from datafarm.planning.feasibility import (
+    AttachedObject,
+    FeasibilityReport,
+    attached_box,
+    check_trajectory,
+    collision_violations,
+)
 from datafarm.planning.geometry import Primitives, make_primitives, table_halfspace
 from datafarm.planning.grasps import (
     GraspConfig,
@@ -995,13 +1003,16 @@ def _realise_pick_place(
     clock.add("grasp_ik", t0)
     tried, last = 0, _MotionError("no IK", f"pick({obj}): no grasp with IK for all six poses")
     for pp in ordered_grasps(st.poses[obj], T_place, grasps, st.q, choose, cfg, clock):
+        specs = _pick_place_specs(problem, st, obj, region, T_place, pp, cfg)
+        blocked = endpoint_collision(specs)
+        if blocked is not None:  # cannot be planned: skipped, not counted as a try
+            last = _MotionError("motion failure", blocked)
+            continue
         if tried >= cfg.max_grasps:
             break
         tried += 1
         try:
-            steps, records = _plan_specs(
-                _pick_place_specs(problem, st, obj, region, T_place, pp, cfg), cfg, extra_path_cost, clock
-            )
+            steps, records = _plan_specs(specs, cfg, extra_path_cost, clock)
         except _MotionError as exc:
             last = exc
             continue
@@ -1013,6 +1024,31 @@ def _realise_pick_place(
         st.support[obj] = region
         return
     raise last
+
+
+def endpoint_collision(specs: list[SegmentSpec | GripperStep]) -> str | None:
+    """The first segment whose start or goal configuration collides under that segment's own
+    check (its scene, sphere set and held object), as "segment 'label' start|goal: what"; None
+    when every endpoint is clear.
+
+    Every segment's check samples its two endpoints (`collision_times`), so a pick-and-place
+    this finds cannot be planned with these configurations; finding it costs milliseconds, while
+    planning the segments before the offending one took 11-21 s per grasp (tray datafarm seed
+    10: the four pink-plush grasps the endpoint cost ranked first all failed the lift's check at
+    t = 0, the closing fingers 0.5-3 mm inside the banana placed beside the toy, and with
+    `max_grasps` = 4 spent on them every placement failed).
+    """
+    ends = np.array([0.0, 1.0])
+    for spec in specs:
+        if isinstance(spec, GripperStep):
+            continue
+        q = torch.stack([spec.q_start, spec.q_goal]).double().numpy()  # (2, 7)
+        found, _ = collision_violations(q, ends, spec.geo.prims, spec.attached, 0.0, spec.spheres)
+        if found:
+            v = min(found, key=lambda f: f.time)
+            where = "start" if v.time == 0.0 else "goal"
+            return f"segment {spec.label!r} {where}: {v.kind} (sphere {v.index} / {v.other}): {v.value:.4g} m"
+    return None
 
 
 def _plan_specs(
