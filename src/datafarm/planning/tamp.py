@@ -1033,10 +1033,10 @@ def endpoint_collision(specs: list[SegmentSpec | GripperStep]) -> str | None:
 
     Every segment's check samples its two endpoints (`collision_times`), so a pick-and-place
     this finds cannot be planned with these configurations; finding it costs milliseconds, while
-    planning the segments before the offending one took 11-21 s per grasp (tray datafarm seed
-    10: the four pink-plush grasps the endpoint cost ranked first all failed the lift's check at
-    t = 0, the closing fingers 0.5-3 mm inside the banana placed beside the toy, and with
-    `max_grasps` = 4 spent on them every placement failed).
+    planning the segments before the offending one took 11-21 s per grasp (tray seed 10: the
+    pink plush lies beside the wooden tray, and all but two of its grasps with IK put the closing
+    fingers up to 3 mm into the tray's wall at the lift's start; the datafarm planner spent
+    `max_grasps` = 4 tries on such grasps at every placement and failed).
     """
     ends = np.array([0.0, 1.0])
     for spec in specs:
