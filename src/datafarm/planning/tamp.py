@@ -36,8 +36,9 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    limits, robot vs scene, self, held object vs scene and arm) of the *timed* trajectory before
    it is accepted. A segment that fails is a motion failure for that grasp; the next grasp, then
    the next placement, then the next skeleton is tried. Before any segment of a grasp is
-   planned, every segment's endpoints are checked (`endpoint_collision`); a grasp whose
-   endpoint collides is skipped without counting toward `max_grasps`.
+   planned, every segment's endpoints are checked (`endpoint_collision`): a grasp whose
+   endpoint collides fails there, as its segment check would, without planning the segments
+   before it (it still counts toward `max_grasps`, so the search tries the same grasps).
 
 Collision sets per segment (`robot_spheres`): "open" for empty-hand transit and the approach;
 "any" (every opening) while holding or opening/closing. The grasped (or just placed) object is
@@ -1003,14 +1004,14 @@ def _realise_pick_place(
     clock.add("grasp_ik", t0)
     tried, last = 0, _MotionError("no IK", f"pick({obj}): no grasp with IK for all six poses")
     for pp in ordered_grasps(st.poses[obj], T_place, grasps, st.q, choose, cfg, clock):
-        specs = _pick_place_specs(problem, st, obj, region, T_place, pp, cfg)
-        blocked = endpoint_collision(specs)
-        if blocked is not None:  # cannot be planned: skipped, not counted as a try
-            last = _MotionError("motion failure", blocked)
-            continue
         if tried >= cfg.max_grasps:
             break
         tried += 1
+        specs = _pick_place_specs(problem, st, obj, region, T_place, pp, cfg)
+        blocked = endpoint_collision(specs)
+        if blocked is not None:  # it would fail at this endpoint: a try, without planning the rest
+            last = _MotionError("motion failure", blocked)
+            continue
         try:
             steps, records = _plan_specs(specs, cfg, extra_path_cost, clock)
         except _MotionError as exc:
@@ -1035,8 +1036,8 @@ def endpoint_collision(specs: list[SegmentSpec | GripperStep]) -> str | None:
     this finds cannot be planned with these configurations; finding it costs milliseconds, while
     planning the segments before the offending one took 11-21 s per grasp (tray seed 10: the
     pink plush lies beside the wooden tray, and all but two of its grasps with IK put the closing
-    fingers up to 3 mm into the tray's wall at the lift's start; the datafarm planner spent
-    `max_grasps` = 4 tries on such grasps at every placement and failed).
+    fingers up to 3 mm into the tray's wall at the lift's start; the datafarm planner planned the
+    transit and approach of each before finding that).
     """
     ends = np.array([0.0, 1.0])
     for spec in specs:
