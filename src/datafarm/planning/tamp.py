@@ -1036,7 +1036,7 @@ def endpoint_collision(specs: list[SegmentSpec | GripperStep]) -> str | None:
     this finds cannot be planned with these configurations; finding it costs milliseconds, while
     planning the segments before the offending one took 11-21 s per grasp (tray seed 10: the
     pink plush lies beside the wooden tray, and all but two of its grasps with IK put the closing
-    fingers up to 3 mm into the tray's wall at the lift's start; the datafarm planner planned the
+    fingers up to 3 mm into the tray's geometry at the lift's start; the datafarm planner planned the
     transit and approach of each before finding that).
     """
     ends = np.array([0.0, 1.0])
