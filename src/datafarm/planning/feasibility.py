@@ -676,6 +676,19 @@ def collision_violations(
 # ---------------------------------------------------------------- the check
 
 
+def position_violations(q: np.ndarray, times: np.ndarray, limits: JointLimits) -> list[Violation]:
+    """The first sample of q (N, 7) at times (N,) below q_min and the first above q_max (at most
+    one Violation each, kind "position"); positions have no tolerance: the limits are the joints'
+    mechanical range."""
+    found = []
+    for bound_of, bad in ((limits.q_min, q < limits.q_min), (limits.q_max, q > limits.q_max)):
+        if bad.any():
+            k = int(np.argmax(bad.any(axis=1)))
+            j = int(np.argmax(bad[k]))
+            found.append(Violation("position", float(times[k]), j, -1, float(q[k, j]), float(bound_of[j])))
+    return found
+
+
 def _check_inputs(q: np.ndarray, t: np.ndarray) -> None:
     if q.ndim != 2 or q.shape[1] != 7 or t.shape != (q.shape[0],) or q.shape[0] < 2:
         raise InputError(
@@ -729,15 +742,7 @@ def check_trajectory(
         found += found_d
     times_c = collision_times(traj, max_joint_step, interp)
     q_c = traj.sample(times_c, interp)  # (N, 7)
-    for lo, hi in ((limits.q_min, None), (None, limits.q_max)):
-        bad = (q_c < lo) if lo is not None else (q_c > hi)
-        if bad.any():
-            k = int(np.argmax(bad.any(axis=1)))
-            j = int(np.argmax(bad[k]))
-            bound = float((lo if lo is not None else hi)[j])  # type: ignore[index]
-            found.append(
-                Violation("position", float(times_c[k] - times_c[0]), j, -1, float(q_c[k, j]), bound)
-            )
+    found += position_violations(q_c, times_c - times_c[0], limits)
     found_c, dist = collision_violations(q_c, times_c, prims, attached, margin, spheres)
     found += found_c
     ordered = tuple(sorted(found, key=lambda v: v.time))
