@@ -15,7 +15,7 @@ from datafarm.planning.tamp import (
     PlannerConfig,
     SegmentSpec,
     TaskPlan,
-    endpoint_collision,
+    endpoint_violation,
     grasp_order,
     make_chooser,
     plan_task,
@@ -24,7 +24,7 @@ from datafarm.planning.tamp import (
 )
 from datafarm.planning.timing import TimingConfig, time_scale
 from datafarm.robot.kinematics import fk
-from datafarm.robot.limits import HOME
+from datafarm.robot.limits import HOME, LIMITS
 from datafarm.robot.spheres import robot_spheres
 from datafarm.sim.execute import ArmSegment, GripperStep
 from datafarm.sim.objects import get_kind
@@ -52,7 +52,7 @@ def test_scene_geometry_owners_match_columns() -> None:
     assert int(full.mask({"banana"}).sum()) == n_banana
 
 
-def test_endpoint_collision_names_the_segment_end_its_check_would_fail() -> None:
+def test_endpoint_violation_names_the_segment_end_its_check_would_fail() -> None:
     """A segment whose goal puts the fingers inside a toy is found without planning it, named at
     its goal (its timed straight line fails the segment check too); reversed, at its start; with
     the toy where the scene has it, every endpoint is clear."""
@@ -67,15 +67,38 @@ def test_endpoint_collision_names_the_segment_end_its_check_would_fail() -> None
     clear = scene_geometry(problem, poses, set())
     spheres = robot_spheres("open")
     close = GripperStep(1.0, 0.8, "close")
-    found = endpoint_collision([SegmentSpec("move", q_home, q_goal, in_hand, spheres), close])
+    found = endpoint_violation([SegmentSpec("move", q_home, q_goal, in_hand, spheres), close])
     assert found is not None and found.startswith("segment 'move' goal: scene_collision")
-    found = endpoint_collision([close, SegmentSpec("back", q_goal, q_home, in_hand, spheres)])
+    found = endpoint_violation([close, SegmentSpec("back", q_goal, q_home, in_hand, spheres)])
     assert found is not None and found.startswith("segment 'back' start: scene_collision")
-    assert endpoint_collision([SegmentSpec("move", q_home, q_goal, clear, spheres), close]) is None
+    assert endpoint_violation([SegmentSpec("move", q_home, q_goal, clear, spheres), close]) is None
     timed = time_scale(straight_line(q_home, q_goal, 20), TimingConfig())
     report = check_trajectory(timed.q, timed.t, in_hand.prims, spheres=spheres)
     assert not report.feasible and report.violation is not None
     assert report.violation.kind == "scene_collision"
+
+
+def test_endpoint_violation_finds_a_joint_past_its_range_at_an_end_or_a_waypoint() -> None:
+    """A goal past joint 7's range is named at the goal, a fixed path's waypoint past it by its
+    index, and the timed straight line to that goal fails the segment check on position."""
+    problem = problem_from_scene(sample_scene("plate", 1))
+    poses = {n: np.asarray(problem.poses[n], dtype=np.float64) for n in problem.objects}
+    clear = scene_geometry(problem, poses, set())
+    spheres = robot_spheres("open")
+    q_home = torch.tensor(HOME, dtype=torch.float64)
+    q_far = q_home.clone()
+    q_far[6] = float(LIMITS.q_min[6]) - 0.04  # the pregrasp of tray seed 10: -2.94 rad
+    found = endpoint_violation([SegmentSpec("transit", q_home, q_far, clear, spheres)])
+    assert found == "segment 'transit' goal: joint 7 at -2.937 vs limit -2.897 rad"
+    path = straight_line(q_home, q_home, 8)
+    path[3, 6] = float(LIMITS.q_max[6]) + 0.01
+    found = endpoint_violation(
+        [SegmentSpec("lift", q_home, q_home, clear, spheres, straight_only=True, path=path)]
+    )
+    assert found is not None and found.startswith("segment 'lift' waypoint 3: joint 7 at 2.907")
+    timed = time_scale(straight_line(q_home, q_far, 20), TimingConfig())
+    report = check_trajectory(timed.q, timed.t, clear.prims, spheres=spheres)
+    assert report.violation is not None and report.violation.kind == "position"
 
 
 def test_grasp_order_is_top_down_first_and_one_per_twin_pair() -> None:

@@ -36,9 +36,11 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    limits, robot vs scene, self, held object vs scene and arm) of the *timed* trajectory before
    it is accepted. A segment that fails is a motion failure for that grasp; the next grasp, then
    the next placement, then the next skeleton is tried. Before any segment of a grasp is
-   planned, every segment's endpoints are checked (`endpoint_collision`): a grasp whose
-   endpoint collides fails there, as its segment check would, without planning the segments
-   before it (it still counts toward `max_grasps`, so the search tries the same grasps).
+   planned, every segment's endpoints and fixed Cartesian waypoints are checked
+   (`endpoint_violation`: joint range and collisions): a grasp that fails there fails as its
+   segment check would, without planning the segments before it (it still counts toward
+   `max_grasps`, so the raw search tries the same grasps; the aligned modes rank only grasps
+   that pass, see `ordered_grasps`).
 
 Collision sets per segment (`robot_spheres`): "open" for empty-hand transit and the approach;
 "any" (every opening) while holding or opening/closing. The grasped (or just placed) object is
@@ -61,6 +63,7 @@ import math
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -83,6 +86,7 @@ from datafarm.planning.feasibility import (
     attached_box,
     check_trajectory,
     collision_violations,
+    position_violations,
 )
 from datafarm.planning.geometry import Primitives, make_primitives, table_halfspace
 from datafarm.planning.grasps import (
@@ -115,7 +119,7 @@ from datafarm.planning.trajopt import (
     quintic,
 )
 from datafarm.robot.kinematics import fk, jacobian
-from datafarm.robot.limits import HOME
+from datafarm.robot.limits import HOME, LIMITS, JointLimits
 from datafarm.robot.spheres import RobotSpheres, robot_spheres
 from datafarm.sim.execute import ArmSegment, GripperStep, Step, TimedPlan
 from datafarm.tasks.scenes import SceneSpec
@@ -425,6 +429,55 @@ class PickPlaceConfigs:
     choices: dict[str, EndpointChoice]
 
 
+class _Pair(NamedTuple):
+    """The endpoint choices of one pick-and-place and the four short paths (n, 7) tracked from
+    them: pre-grasp <- grasp -> lift, pre-place <- place -> retreat (each starting at its choice)."""
+
+    grasp: EndpointChoice
+    place: EndpointChoice
+    to_pregrasp: np.ndarray
+    lift: np.ndarray
+    to_preplace: np.ndarray
+    retreat: np.ndarray
+
+
+def _choose_tracked(
+    q: Tensor,
+    admitted: Tensor,
+    q_from: Tensor,
+    is_twin: Tensor,
+    choose: EndpointChooser,
+    T: Tensor,
+    targets: tuple[Tensor, Tensor],
+    cfg: PlannerConfig,
+) -> tuple[EndpointChoice, np.ndarray, np.ndarray] | None:
+    """The chooser's pick among the admitted (N,) candidates q (N, 7) of pose T (4, 4) whose two
+    short straight moves (to each target pose (4, 4)) track their line and stay inside the joint
+    range: a choice that fails is withdrawn and the chooser asked again. Returns (choice, the
+    track to targets[0], the track to targets[1]), or None when no candidate passes.
+
+    Why: the joint range is the one limit a tracked move can leave that no later choice mends
+    (tray seed 10: pink-plush grasps at joint 7 = 2.84 rad reach 2.94 rad at the pre-grasp 10 cm
+    up, past the 2.897 rad limit, while other candidates of the same pose stay inside it).
+    """
+    limits = cfg.timing.limits()
+    n = cfg.straight_waypoints
+    admitted = admitted.clone()
+    while bool(admitted.any()):
+        choice = choose(q, admitted, q_from, is_twin)
+        if choice is None:
+            return None
+        a, b = (cartesian_track(choice.q, T, T1, n) for T1 in targets)
+        if (
+            a is not None
+            and b is not None
+            and not position_violations(np.concatenate([a, b]), np.zeros(2 * n), limits)
+        ):
+            return choice, a, b
+        admitted[choice.index] = False
+    return None
+
+
 def _choose_pair(
     q: Tensor,
     valid: Tensor,
@@ -434,38 +487,41 @@ def _choose_pair(
     cfg: PlannerConfig,
     T_grasp: Tensor,
     T_place: Tensor,
-    twin_ok: bool = True,
-) -> tuple[EndpointChoice, EndpointChoice, Tensor, np.ndarray, np.ndarray] | None:
+    twins: tuple[bool, ...] = (False, True),
+) -> _Pair | None:
     """Grasp and place configurations of one grasp from candidates q (2, N, 7), valid (2, N).
 
     The grasp representative (the pose or its pi-twin, `is_twin` (N,)) holds for the whole
     pick-and-place, so for each representative the grasp is chosen from q_current and the place
-    from the end of the lift, and the representative whose two choices cost least in sum is
-    taken (the raw chooser admits only the given pose; `twin_ok` False: neither does this, the
-    grasp set does not admit the twin). The place is chosen with the representative fixed, so
-    its candidates all count as the pose's own there. Returns (grasp choice, place choice,
-    lift configuration, lift path, path to the pre-grasp), or None when no representative has
-    both endpoints and the short grasp moves.
+    from the end of the lift, each among the candidates whose short moves stay on their line and
+    inside the joint range (`_choose_tracked`), and the representative whose two choices cost
+    least in sum is taken (the raw chooser admits only the given pose). `twins`: the
+    representatives to consider (is_twin values; (False,) where the grasp set does not admit the
+    twin). The place is chosen with the representative fixed, so its candidates all count as the
+    pose's own there. None when no representative has both endpoints and the short moves.
     """
     best, best_cost = None, math.inf
-    n = cfg.straight_waypoints
-    for twin in (False, True) if twin_ok else (False,):
+    up, lift_h = cfg.grasp.pregrasp_offset, cfg.grasp.lift_height
+    for twin in twins:
         side = is_twin == twin
-        grasp = choose(q[0], valid[0] & side, q_current, is_twin)
-        if grasp is None:
+        T_g, T_p = (twin_pose(T_grasp), twin_pose(T_place)) if twin else (T_grasp, T_place)
+        at_grasp = _choose_tracked(
+            q[0], valid[0] & side, q_current, is_twin, choose, T_g,
+            (pregrasp_poses(T_g, up), lift_poses(T_g, lift_h)), cfg,
+        )  # fmt: skip
+        if at_grasp is None:
             continue
-        T_g = twin_pose(T_grasp) if twin else T_grasp
-        to_pre = cartesian_track(grasp.q, T_g, pregrasp_poses(T_g, cfg.grasp.pregrasp_offset), n)
-        lift = cartesian_track(grasp.q, T_g, lift_poses(T_g, cfg.grasp.lift_height), n)
-        if to_pre is None or lift is None:
+        grasp, to_pre, lift = at_grasp
+        at_place = _choose_tracked(
+            q[1], valid[1] & side, torch.from_numpy(lift[-1]), torch.zeros_like(is_twin), choose, T_p,
+            (lift_poses(T_p, lift_h), pregrasp_poses(T_p, up)), cfg,
+        )  # fmt: skip
+        if at_place is None:
             continue
-        q_lift = torch.from_numpy(lift[-1])
-        place = choose(q[1], valid[1] & side, q_lift, torch.zeros_like(is_twin))
-        if place is None:
-            continue
+        place, to_preplace, retreat = at_place
         cost = float(grasp.cost[grasp.index]) + float(place.cost[place.index])
         if cost < best_cost:
-            best, best_cost = (grasp, place, q_lift, lift, to_pre), cost
+            best, best_cost = _Pair(grasp, place, to_pre, lift, to_preplace, retreat), cost
     return best
 
 
@@ -477,8 +533,11 @@ def pick_place_configs(
     q_current: Tensor,
     choose: EndpointChooser,
     cfg: PlannerConfig,
+    twins: tuple[bool, ...] = (False, True),
 ) -> PickPlaceConfigs | None:
-    """The configurations and short paths of a pick-and-place with grasp g, or None (no IK)."""
+    """The configurations and short paths of a pick-and-place with grasp g, or None (no IK).
+    twins: the representatives the endpoint choice may take (False: the pose, True: its pi-twin,
+    where the grasp set admits it)."""
     T_og = grasps.T_obj_tcp[g].double()
     T_grasp = torch.from_numpy(T_world_obj) @ T_og  # (4, 4)
     T_place = torch.from_numpy(T_world_place) @ T_og
@@ -491,36 +550,27 @@ def pick_place_configs(
         unrefined = cands.q
         q_cands = choose.refine(cands.q.reshape(-1, 7), poses.reshape(-1, 4, 4), cands.valid.reshape(-1))
         q_cands = q_cands.reshape(cands.q.shape)
-    twin_ok = grasps.twin(g) is not None
-    pair = _choose_pair(
-        q_cands, cands.valid, cands.is_twin, q_current, choose, cfg, T_grasp, T_place, twin_ok
-    )
+    if grasps.twin(g) is None:
+        twins = tuple(t for t in twins if not t)
+    pair = _choose_pair(q_cands, cands.valid, cands.is_twin, q_current, choose, cfg, T_grasp, T_place, twins)
     if pair is None:
         return None
-    grasp_choice, place_choice, q_lift, lift, to_pre = pair
+    grasp_choice, place_choice = pair.grasp, pair.place
     if unrefined is not None:
         grasp_choice = dataclasses.replace(grasp_choice, unrefined=unrefined[0])
         place_choice = dataclasses.replace(place_choice, unrefined=unrefined[1])
-    twin = grasp_choice.twin
-    if twin:  # the twin representative: the same grasp turned by pi about the approach axis
-        T_grasp, T_place = twin_pose(T_grasp), twin_pose(T_place)
-    n = cfg.straight_waypoints
-    to_preplace = cartesian_track(place_choice.q, T_place, lift_poses(T_place, cfg.grasp.lift_height), n)
-    retreat = cartesian_track(place_choice.q, T_place, pregrasp_poses(T_place, cfg.grasp.pregrasp_offset), n)
-    if to_preplace is None or retreat is None:
-        return None
     paths = {
-        "approach": to_pre[::-1].copy(),
-        "lift": lift,
-        "place": to_preplace[::-1].copy(),
-        "retreat": retreat,
+        "approach": pair.to_pregrasp[::-1].copy(),
+        "lift": pair.lift,
+        "place": pair.to_preplace[::-1].copy(),
+        "retreat": pair.retreat,
     }
     q = {
-        "pregrasp": torch.from_numpy(to_pre[-1]), "grasp": grasp_choice.q.double(), "lift": q_lift,
-        "preplace": torch.from_numpy(to_preplace[-1]), "place": place_choice.q.double(),
-        "retreat": torch.from_numpy(retreat[-1]),
+        "pregrasp": torch.from_numpy(pair.to_pregrasp[-1]), "grasp": grasp_choice.q.double(),
+        "lift": torch.from_numpy(pair.lift[-1]), "preplace": torch.from_numpy(pair.to_preplace[-1]),
+        "place": place_choice.q.double(), "retreat": torch.from_numpy(pair.retreat[-1]),
     }  # fmt: skip
-    gi = int(grasps.twin_index[g]) if twin else g
+    gi = int(grasps.twin_index[g]) if grasp_choice.twin else g
     T_used = grasps.T_obj_tcp[gi].double().numpy()
     return PickPlaceConfigs(gi, T_used, q, paths, {"grasp": grasp_choice, "place": place_choice})
 
@@ -876,17 +926,23 @@ def ordered_grasps(
     choose: EndpointChooser,
     cfg: PlannerConfig,
     clock: _Clock,
+    screen: Callable[[PickPlaceConfigs], str | None] | None = None,
 ) -> Iterator[PickPlaceConfigs]:
     """The pick-and-place configurations of the grasps that have IK, in the order to try them.
 
     Raw (no endpoint cost): `grasp_order`. With an endpoint cost, the first `cfg.rank_grasps`
-    grasps that have IK among those of the leading site class (the first grasp's tilt and
-    distance from the body's middle: top-down at the middle when there is one; they differ in
-    TCP height) come first, sorted by the summed cost of their grasp and place endpoints (c_conf
-    in the aligned modes: a posture typical of the reference at both ends), then the rest in
-    `grasp_order`. Computed lazily. Ranking across sites was tried and dropped: on plate seed 2
-    it picked a top-down grasp 1 cm off the blue elephant's middle, whose palm then pressed the
-    toy with 81 N at closing (the middle grasp: no contact).
+    grasps that have IK and pass `screen` (None: no reason to reject them) among those of the
+    leading site class (the first grasp's tilt and distance from the body's middle: top-down at
+    the middle when there is one; they differ in TCP height) come first, sorted by the summed
+    cost of their grasp and place endpoints (c_conf in the aligned modes: a posture typical of
+    the reference at both ends), then the rest in `grasp_order`, unscreened. A ranked grasp
+    whose chosen representative fails `screen` is ranked with its other representative (the
+    pose turned by pi about the approach axis) if that passes. Computed lazily. Why screen the
+    ranked ones: a ranking that fills its places with grasps bound to fail spends the whole
+    `max_grasps` budget on them (tray seed 10: c_conf chose the pi-twin of every pink-plush
+    grasp, and each twin put the closing fingers into the wooden tray). Ranking across sites was tried and
+    dropped: on plate seed 2 it picked a top-down grasp 1 cm off the blue elephant's middle,
+    whose palm then pressed the toy with 81 N at closing (the middle grasp: no contact).
     """
     order = grasp_order(grasps)
     ranked: list[PickPlaceConfigs] = []
@@ -900,6 +956,10 @@ def ordered_grasps(
             done += 1
             t0 = time.perf_counter()
             pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg)
+            if pp is not None and screen is not None and screen(pp) is not None:
+                other = (not pp.choices["grasp"].twin,)  # the grasp turned by pi, if it passes
+                pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg, other)
+                pp = pp if pp is not None and screen(pp) is None else None
             clock.add("grasp_ik", t0)
             if pp is not None:
                 ranked.append(pp)
@@ -1002,14 +1062,22 @@ def _realise_pick_place(
     t0 = time.perf_counter()
     grasps = _movable_grasps(problem, obj, cfg)
     clock.add("grasp_ik", t0)
+    screened: dict[int, tuple[list[SegmentSpec | GripperStep], str | None]] = {}
+
+    def screen(pp: PickPlaceConfigs) -> str | None:  # once per grasp (ranking, then the loop)
+        if pp.grasp_index not in screened:
+            specs = _pick_place_specs(problem, st, obj, region, T_place, pp, cfg)
+            screened[pp.grasp_index] = specs, endpoint_violation(specs, cfg.timing.limits())
+        return screened[pp.grasp_index][1]
+
     tried, last = 0, _MotionError("no IK", f"pick({obj}): no grasp with IK for all six poses")
-    for pp in ordered_grasps(st.poses[obj], T_place, grasps, st.q, choose, cfg, clock):
+    for pp in ordered_grasps(st.poses[obj], T_place, grasps, st.q, choose, cfg, clock, screen):
         if tried >= cfg.max_grasps:
             break
         tried += 1
-        specs = _pick_place_specs(problem, st, obj, region, T_place, pp, cfg)
-        blocked = endpoint_collision(specs)
-        if blocked is not None:  # it would fail at this endpoint: a try, without planning the rest
+        blocked = screen(pp)
+        specs = screened[pp.grasp_index][0]
+        if blocked is not None:  # it would fail there: a try, without planning the rest
             last = _MotionError("motion failure", blocked)
             continue
         try:
@@ -1027,28 +1095,37 @@ def _realise_pick_place(
     raise last
 
 
-def endpoint_collision(specs: list[SegmentSpec | GripperStep]) -> str | None:
-    """The first segment whose start or goal configuration collides under that segment's own
-    check (its scene, sphere set and held object), as "segment 'label' start|goal: what"; None
-    when every endpoint is clear.
+def endpoint_violation(specs: list[SegmentSpec | GripperStep], limits: JointLimits = LIMITS) -> str | None:
+    """The first configuration that a segment's own check is bound to reject, found without
+    planning: a segment's start or goal, or a waypoint of its fixed Cartesian path (`path`, which
+    the straight segments are timed through as they are), outside the joint range or colliding
+    under that segment's scene, sphere set and held object. Named as "segment 'label' start|goal|
+    waypoint k: what"; None when every such configuration passes.
 
-    Every segment's check samples its two endpoints (`collision_times`), so a pick-and-place
-    this finds cannot be planned with these configurations; finding it costs milliseconds, while
-    planning the segments before the offending one took 11-21 s per grasp (tray seed 10: the
-    pink plush lies beside the wooden tray, and all but two of its grasps with IK put the closing
-    fingers up to 3 mm into the tray's geometry at the lift's start; the datafarm planner planned the
-    transit and approach of each before finding that).
+    Every segment's check samples its endpoints and path waypoints (`collision_times`), so a
+    pick-and-place this finds cannot be planned with these configurations; finding it costs
+    milliseconds, while planning the segments before the offending one took 11-50 s per grasp.
+    Tray seed 10: the pink plush lies beside the wooden tray, and all but two of its grasps with
+    IK put the closing fingers up to 3 mm into the tray's geometry at the lift's start; the two
+    left have their pregrasp (tracked 10 cm up from the grasp) at joint 7 = -2.94 rad, past the
+    -2.897 rad limit, which the transit to it met after 27-62 s of planning.
     """
-    ends = np.array([0.0, 1.0])
     for spec in specs:
         if isinstance(spec, GripperStep):
             continue
-        q = torch.stack([spec.q_start, spec.q_goal]).double().numpy()  # (2, 7)
-        found, _ = collision_violations(q, ends, spec.geo.prims, spec.attached, 0.0, spec.spheres)
+        ends = torch.stack([spec.q_start, spec.q_goal]).double().numpy()  # (2, 7)
+        q = ends if spec.path is None else np.concatenate([ends, spec.path[1:-1]])  # (2 + n - 2, 7)
+        where = np.arange(len(q), dtype=np.float64)  # "time" = index into q
+        found = position_violations(q, where, limits)
+        found += collision_violations(q, where, spec.geo.prims, spec.attached, 0.0, spec.spheres)[0]
         if found:
             v = min(found, key=lambda f: f.time)
-            where = "start" if v.time == 0.0 else "goal"
-            return f"segment {spec.label!r} {where}: {v.kind} (sphere {v.index} / {v.other}): {v.value:.4g} m"
+            k = int(v.time)
+            at = ("start", "goal")[k] if k < 2 else f"waypoint {k - 1}"
+            what = f"joint {v.index + 1} at {v.value:.4g} vs limit {v.limit:.4g} rad"
+            if v.kind != "position":
+                what = f"{v.kind} (sphere {v.index} / {v.other}): {v.value:.4g} m"
+            return f"segment {spec.label!r} {at}: {what}"
     return None
 
 
