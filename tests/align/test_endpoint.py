@@ -26,6 +26,7 @@ from datafarm.planning.endpoints import ik_candidates, raw_choice, twin_pose
 from datafarm.planning.grasps import grasps_for
 from datafarm.planning.symbolic import pose_matrix
 from datafarm.planning.tamp import (
+    PickPlaceConfigs,
     PlannerConfig,
     _Clock,
     _movable_grasps,
@@ -351,6 +352,39 @@ def test_aligned_grasps_are_tried_in_order_of_their_endpoints_summed_c_conf(
         itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, make_chooser(None), cfg, _Clock()), 4)
     )
     assert [pp.grasp_index for pp in raw] == order[:4]
+
+
+def test_aligned_ranking_takes_the_other_representative_of_a_grasp_that_fails_the_screen(
+    gmm: GaussianMixtureModel,
+) -> None:
+    """A ranked grasp whose chosen representative fails the screen is ranked with its pi-twin
+    instead; a grasp whose two representatives both fail is not ranked at all."""
+    cfg = PlannerConfig()
+    grasps = grasps_for(CATALOG["blue_elephant"], robot_spheres("open"), cfg.grasp)
+    T_obj = pose_matrix((0.55, 0.15, 0.0), (math.cos(0.4), 0.0, 0.0, math.sin(0.4)))
+    T_place = pose_matrix((0.45, -0.25, 0.0), (math.cos(1.1), 0.0, 0.0, math.sin(1.1)))
+    aligned = make_chooser(endpoint_cost(gmm), endpoint_refiner(gmm))
+
+    def primary(i: int) -> int:
+        twin = grasps.twin(i)
+        return i if twin is None else min(i, twin)
+
+    plain = list(itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, aligned, cfg, _Clock()), 2))
+    best, dropped = plain[0].grasp_index, primary(plain[1].grasp_index)
+    assert grasps.twin(best) is not None
+
+    def screen(pp: PickPlaceConfigs) -> str | None:
+        if pp.grasp_index == best:
+            return "the chosen representative collides"
+        return "both representatives collide" if primary(pp.grasp_index) == dropped else None
+
+    got = list(
+        itertools.islice(ordered_grasps(T_obj, T_place, grasps, HOME_T, aligned, cfg, _Clock(), screen), 8)
+    )
+    assert dropped not in {primary(pp.grasp_index) for pp in got}
+    turned = [pp for pp in got if primary(pp.grasp_index) == primary(best)]
+    assert len(turned) == 1 and turned[0].grasp_index == int(grasps.twin_index[best])
+    assert turned[0].choices["grasp"].twin != plain[0].choices["grasp"].twin
 
 
 def test_aligned_placements_are_tried_in_order_of_their_pick_and_place_c_conf(

@@ -7,17 +7,20 @@ import pytest
 import torch
 
 from datafarm.errors import ConfigError
+from datafarm.planning.endpoints import ik_candidates, raw_choice
 from datafarm.planning.feasibility import check_trajectory
-from datafarm.planning.grasps import grasps_for
+from datafarm.planning.grasps import grasps_for, pregrasp_poses
 from datafarm.planning.symbolic import TABLE, problem_from_scene
 from datafarm.planning.tamp import (
     PlanFailure,
     PlannerConfig,
     SegmentSpec,
     TaskPlan,
+    cartesian_track,
     endpoint_violation,
     grasp_order,
     make_chooser,
+    pick_place_configs,
     plan_task,
     scene_geometry,
     straight_line,
@@ -99,6 +102,29 @@ def test_endpoint_violation_finds_a_joint_past_its_range_at_an_end_or_a_waypoint
     timed = time_scale(straight_line(q_home, q_far, 20), TimingConfig())
     report = check_trajectory(timed.q, timed.t, clear.prims, spheres=spheres)
     assert report.violation is not None and report.violation.kind == "position"
+
+
+def test_pick_place_configs_passes_over_a_choice_whose_pregrasp_leaves_the_joint_range() -> None:
+    """The raw chooser's nearest IK candidate of this grasp (tray seed 10's pink plush) has joint
+    7 at -2.85 rad, and tracking the TCP 10 cm back to the pre-grasp takes it to -2.94, past the
+    -2.897 limit; the configurations returned are another candidate's, every short path inside
+    the range and on its line."""
+    cfg = PlannerConfig()
+    q_near = torch.tensor([-0.81, 0.59, 0.4, -2.02, -0.39, 2.54, -2.85], dtype=torch.float64)
+    T = fk(q_near)
+    grasps = grasps_for(get_kind("pink_plush"))
+    T_obj = (T @ torch.linalg.inv(grasps.T_obj_tcp[0].double())).numpy()
+    cands = ik_candidates(T[None], with_twin=False, config=cfg.endpoint)
+    first = raw_choice(cands.q[0], cands.valid[0], q_near)
+    assert first is not None
+    up = cartesian_track(first.q, T, pregrasp_poses(T, cfg.grasp.pregrasp_offset), cfg.straight_waypoints)
+    assert up is not None and up[-1, 6] < LIMITS.q_min[6]
+    pp = pick_place_configs(T_obj, T_obj, grasps, 0, q_near, make_chooser(None), cfg)
+    assert pp is not None and not pp.choices["grasp"].twin
+    assert float((pp.q["grasp"] - first.q).abs().max()) > 0.1
+    paths = np.concatenate(list(pp.paths.values()))
+    assert (paths >= LIMITS.q_min).all() and (paths <= LIMITS.q_max).all()
+    np.testing.assert_allclose(fk(pp.q["grasp"]).numpy(), T.numpy(), atol=2e-3)
 
 
 def test_grasp_order_is_top_down_first_and_one_per_twin_pair() -> None:
