@@ -23,7 +23,8 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    least together is kept (`_choose_pair`). The four short moves around them (approach from the
    pre-grasp, lift, place from the pre-place, retreat) are straight TCP lines tracked by damped
    Gauss-Newton from the chosen configuration (`cartesian_track`), so the fingers descend on
-   their approach line;
+   their approach line; a choice whose moves leave their line or the joint range is withdrawn
+   and the chooser asked again (`_choose_tracked`);
 4. the motion segments, in order: transit (-> pre-grasp), approach, close, lift, transit
    (-> pre-place), place, open, retreat, ..., and a final return to HOME. Each segment is the
    straight joint-space line with a rest-to-rest quintic when that passes the check, otherwise
@@ -940,9 +941,10 @@ def ordered_grasps(
     pose turned by pi about the approach axis) if that passes. Computed lazily. Why screen the
     ranked ones: a ranking that fills its places with grasps bound to fail spends the whole
     `max_grasps` budget on them (tray seed 10: c_conf chose the pi-twin of every pink-plush
-    grasp, and each twin put the closing fingers into the wooden tray). Ranking across sites was tried and
-    dropped: on plate seed 2 it picked a top-down grasp 1 cm off the blue elephant's middle,
-    whose palm then pressed the toy with 81 N at closing (the middle grasp: no contact).
+    grasp, and each twin put the closing fingers into the wooden tray). Ranking across sites
+    was tried and dropped: on plate seed 2 it picked a top-down grasp 1 cm off the blue
+    elephant's middle, whose palm then pressed the toy with 81 N at closing (the middle grasp:
+    no contact).
     """
     order = grasp_order(grasps)
     ranked: list[PickPlaceConfigs] = []
@@ -1104,11 +1106,11 @@ def endpoint_violation(specs: list[SegmentSpec | GripperStep], limits: JointLimi
 
     Every segment's check samples its endpoints and path waypoints (`collision_times`), so a
     pick-and-place this finds cannot be planned with these configurations; finding it costs
-    milliseconds, while planning the segments before the offending one took 11-50 s per grasp.
-    Tray seed 10: the pink plush lies beside the wooden tray, and all but two of its grasps with
-    IK put the closing fingers up to 3 mm into the tray's geometry at the lift's start; the two
-    left have their pregrasp (tracked 10 cm up from the grasp) at joint 7 = -2.94 rad, past the
-    -2.897 rad limit, which the transit to it met after 27-62 s of planning.
+    milliseconds, while planning the segments before the offending one took 11-62 s per grasp
+    (tray seed 10: the pink plush lies beside the wooden tray, and most of its grasps with IK
+    put the closing fingers up to 3 mm into the tray's geometry at the lift's start). The
+    short moves of `pick_place_configs` are already held inside the joint range
+    (`_choose_tracked`); the range is checked here too so that the screen covers every spec.
     """
     for spec in specs:
         if isinstance(spec, GripperStep):
