@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -130,3 +134,46 @@ def test_cli_generate_refuses_alignment_modes_without_a_model(tmp_path: Path) ->
     assert isinstance(result.exception, ConfigError)
     assert "needs --model" in str(result.exception)
     assert not (tmp_path / "d").exists()
+
+
+def _children(pid: int) -> list[int]:
+    """Live (not zombie) child processes of `pid` (Linux /proc)."""
+    path = Path(f"/proc/{pid}/task/{pid}/children")
+    kids = [int(k) for k in path.read_text().split()] if path.exists() else []
+    return [k for k in kids if _alive(k)]
+
+
+def _alive(pid: int) -> bool:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except FileNotFoundError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="reads child processes from /proc")
+def test_sigterm_to_a_two_worker_run_stops_its_workers(tmp_path: Path) -> None:
+    """`kill` of a run with worker processes exits 128 + SIGTERM and takes the workers with it,
+    while they are still planning (raw tray seeds take seconds to minutes each)."""
+    script = (
+        "from datafarm.pipeline.generate import generate\n"
+        f"generate('tray', n=20, out={str(tmp_path / 'd')!r}, images=False, workers=2)\n"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script])
+    try:
+        deadline = time.monotonic() + 120
+        while len(_children(proc.pid)) < 2 and time.monotonic() < deadline:
+            time.sleep(0.5)
+        kids = _children(proc.pid)
+        assert len(kids) >= 2, "the workers did not start"
+        time.sleep(10.0)  # past the workers' start-up: they are planning
+        assert proc.poll() is None
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 30
+        while any(_alive(k) for k in kids) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        assert not any(_alive(k) for k in kids)
+    finally:
+        proc.kill()

@@ -229,15 +229,27 @@ def _outcomes(
         yield from (run_here(s) for s in seeds)
         return
     import multiprocessing
+    import signal
+    import threading
 
     # spawn: fresh interpreters (no forked torch/OpenMP or GL state); the pool is terminated
     # as soon as the caller has its successes, so seeds still running are abandoned.
     pool = multiprocessing.get_context("spawn").Pool(workers, _init_worker, init_args)
+    # SIGTERM (`kill`, a batch scheduler's cancel) would end this process without the `finally`
+    # below and leave the workers planning until they next write to it; as SystemExit it stops them.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _exit_on_signal) if main else None
     try:
         yield from pool.imap(_worker_attempt, seeds, chunksize=1)
     finally:
         pool.terminate()
         pool.join()
+        if main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _exit_on_signal(signum: int, frame: object) -> None:
+    raise SystemExit(128 + signum)
 
 
 # ---------------------------------------------------------------- the run
