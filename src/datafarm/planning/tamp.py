@@ -460,6 +460,10 @@ def _choose_tracked(
     Why: the joint range is the one limit a tracked move can leave that no later choice mends
     (tray seed 10: pink-plush grasps at joint 7 = 2.84 rad reach 2.94 rad at the pre-grasp 10 cm
     up, past the 2.897 rad limit, while other candidates of the same pose stay inside it).
+    The next candidate can cost far more: on tray seed 12 the datafarm planner's brown-plush
+    grasp went from c_conf 11.4 (withdrawn, joint 7 at 2.93 rad on its way up) to 241, and that
+    plan, the first found, was kept; without the withdrawal the planner's plan for that seed
+    grasped it at c_conf -2.9.
     """
     limits = cfg.timing.limits()
     n = cfg.straight_waypoints
