@@ -387,6 +387,59 @@ def test_aligned_ranking_takes_the_other_representative_of_a_grasp_that_fails_th
     assert turned[0].choices["grasp"].twin != plain[0].choices["grasp"].twin
 
 
+class MiddleAverse:
+    """c_conf plus `penalty` where the TCP is within 2 mm of the body's middle plane (x = 0 in
+    the object's frame) near either object pose: a reference that never grasped a toy there."""
+
+    def __init__(self, gmm: GaussianMixtureModel, T_world_objs: list[np.ndarray], penalty: float) -> None:
+        self.gmm, self.penalty = gmm, penalty
+        self.T_obj_world = [torch.from_numpy(np.linalg.inv(T)) for T in T_world_objs]
+
+    def __call__(self, q: Tensor, q_current: Tensor) -> Tensor:
+        p_world = fk(q.double())[..., :, 3]  # (N, 4)
+        middle = torch.zeros(q.shape[0], dtype=torch.bool)
+        for T in self.T_obj_world:
+            p_obj = p_world @ T.T  # (N, 4)
+            middle |= (p_obj[:, 0].abs() < 0.002) & (p_obj[:, :3].norm(dim=-1) < 0.1)
+        return self.gmm.c_conf(q.double()).double() + self.penalty * middle.double()
+
+
+def test_an_aligned_grasp_above_the_typical_cost_is_tried_after_the_next_typical_grasps(
+    gmm: GaussianMixtureModel,
+) -> None:
+    """With `typical_endpoint_cost`, ranked grasps with an endpoint above it wait while the next
+    `max_grasps` grasps of the fixed order are screened: those under it come first (in that
+    order), then the held ones by summed cost, then the rest; without it, the plain ranking."""
+    grasps = grasps_for(CATALOG["blue_elephant"], robot_spheres("open"), PlannerConfig().grasp)
+    T_obj = pose_matrix((0.55, 0.15, 0.0), (math.cos(0.4), 0.0, 0.0, math.sin(0.4)))
+    T_place = pose_matrix((0.45, -0.25, 0.0), (math.cos(1.1), 0.0, 0.0, math.sin(1.1)))
+    averse = make_chooser(MiddleAverse(gmm, [T_obj, T_place], 100.0), endpoint_refiner(gmm))
+    order = grasp_order(grasps)
+    middle = [g for g in order if abs(float(grasps.T_obj_tcp[g, 0, 3])) < 1e-6]
+
+    def primary(i: int) -> int:
+        twin = grasps.twin(i)
+        return i if twin is None else min(i, twin)
+
+    def worst(pp: PickPlaceConfigs) -> float:
+        return max(float(c.cost[c.index]) for c in pp.choices.values())
+
+    def first(cfg: PlannerConfig, k: int) -> list[PickPlaceConfigs]:
+        found = ordered_grasps(T_obj, T_place, grasps, HOME_T, averse, cfg, _Clock())
+        return list(itertools.islice(found, k))
+
+    plain = first(PlannerConfig(), 7)
+    head = [g for g in order[:2] if g in middle]
+    assert len(head) == 2 and {primary(pp.grasp_index) for pp in plain[:2]} == set(head)
+    assert min(worst(pp) for pp in plain[:2]) > 100.0  # the preferred site is atypical here
+    ceiling = 60.0
+    assert all(worst(pp) < ceiling for pp in plain[2:6])  # the next four are not
+    held = first(PlannerConfig(typical_endpoint_cost=ceiling), 7)
+    assert [primary(pp.grasp_index) for pp in held[:4]] == order[2:6]
+    assert [pp.grasp_index for pp in held[4:6]] == [pp.grasp_index for pp in plain[:2]]  # by summed cost
+    assert primary(held[6].grasp_index) == order[6]
+
+
 def test_aligned_placements_are_tried_in_order_of_their_pick_and_place_c_conf(
     gmm: GaussianMixtureModel,
 ) -> None:

@@ -9,8 +9,8 @@ import pytest
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.jsonutil import json_safe
-from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode
-from datafarm.planning.tamp import blend_corners, join_segments, split_at, stroke_groups
+from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode, planner_hooks
+from datafarm.planning.tamp import PlannerConfig, blend_corners, join_segments, split_at, stroke_groups
 from datafarm.robot import HOME
 from datafarm.sim.execute import ArmSegment, GripperStep
 
@@ -30,6 +30,18 @@ def test_check_mode() -> None:
         check_mode("no-style", has_model=False)
     with pytest.raises(InputError, match="--mode must be one of"):
         check_mode("aligned", has_model=True)
+
+
+def test_modes_with_endpoint_selection_hold_back_endpoints_above_the_reference_p99() -> None:
+    from tests.reference.test_bundle import _model
+
+    model = _model()  # c_conf p99 = 3.0
+    for mode in MODES:
+        hooks = planner_hooks(mode, model)
+        expected = 3.0 if "endpoint" in COMPONENTS[mode] else None
+        assert hooks.planner.typical_endpoint_cost == expected, mode
+    given = planner_hooks("datafarm", model, PlannerConfig(typical_endpoint_cost=math.inf))
+    assert given.planner.typical_endpoint_cost == math.inf  # a caller's own value stands
 
 
 def _seg(q0: float, q1: float, n: int = 11, label: str = "s") -> ArmSegment:

@@ -145,7 +145,8 @@ def planner_hooks(
 ) -> PlannerHooks:
     """The seams of `plan_task` for `mode` (see the module docstring). Endpoint selection also
     slides the IK candidates along their self-motion manifolds first (`refine`, default
-    `RefineConfig()`; `RefineConfig(steps=0)` is the paper's operator alone)."""
+    `RefineConfig()`; `RefineConfig(steps=0)` is the paper's operator alone). With endpoint
+    selection, the planner's `typical_endpoint_cost` defaults to the reference's c_conf p99."""
     check_mode(mode, model is not None)
     pcfg = planner or PlannerConfig()
     clock = OperatorClock()
@@ -155,6 +156,8 @@ def planner_hooks(
     assert model is not None
     path_cfg = path or PathConfig()
     e_cost = _timed_cost(endpoint_cost(model), clock) if "endpoint" in use else None
+    if e_cost is not None and pcfg.typical_endpoint_cost is None:  # inf: no hold
+        pcfg = dataclasses.replace(pcfg, typical_endpoint_cost=model.percentiles["c_conf"]["p99"])
     refine_cfg = refine or RefineConfig()
     e_refine = None
     if "endpoint" in use and refine_cfg.steps > 0:

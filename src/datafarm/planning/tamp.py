@@ -13,7 +13,8 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
    closing fingers `finger_clearance` above it: closed, the pads reach 3.3 cm), tried in a
    fixed preference order (top-down first, then by tilt, then nearest the body's middle; with an
    endpoint cost the preferred site's grasps, which differ in height, are ranked by it first,
-   `ordered_grasps`);
+   and one with an endpoint above `typical_endpoint_cost` waits for the next grasps that have
+   none, `ordered_grasps`);
 3. IK candidates of the grasp pose and of its pi-twin; the *endpoint chooser* picks the grasp
    configuration (raw: `endpoints.raw_choice`, the valid candidate of the given pose nearest the
    current configuration; the alignment stage passes c_conf as `endpoint_cost`, which also admits
@@ -167,6 +168,10 @@ class PlannerConfig:
         the aligned planner tries the same placements as the raw one, reordered: ranking 6 was
         tried, and on plate seed 1 it spent the 3 tries on placements whose place motions
         collided and took a worse skeleton (3 of its 6 endpoints above the c_conf p99).
+        typical_endpoint_cost: with an endpoint cost, the cost above which an endpoint counts as
+        atypical (the alignment stage sets the reference's c_conf p99); a ranked grasp with such
+        an endpoint is tried after the next grasps whose endpoints are under it
+        (`ordered_grasps`). None: no such hold.
     """
 
     min_tcp_height: float = 0.027
@@ -189,6 +194,7 @@ class PlannerConfig:
     corner_radius: float = 0.05
     rank_grasps: int = 4
     rank_placements: int = 3
+    typical_endpoint_cost: float | None = None
     timing: TimingConfig = field(default_factory=TimingConfig)
     rrt: RRTConfig = field(default_factory=lambda: RRTConfig(time_limit=10.0))
 
@@ -940,40 +946,88 @@ def ordered_grasps(
     leading site class (the first grasp's tilt and distance from the body's middle: top-down at
     the middle when there is one; they differ in TCP height) come first, sorted by the summed
     cost of their grasp and place endpoints (c_conf in the aligned modes: a posture typical of
-    the reference at both ends), then the rest in `grasp_order`, unscreened. A ranked grasp
-    whose chosen representative fails `screen` is ranked with its other representative (the
-    pose turned by pi about the approach axis) if that passes. Computed lazily. Why screen the
-    ranked ones: a ranking that fills its places with grasps bound to fail spends the whole
-    `max_grasps` budget on them (tray seed 10: c_conf chose the pi-twin of every pink-plush
-    grasp, and each twin put the closing fingers into the wooden tray). Ranking across sites
-    was tried and dropped: on plate seed 2 it picked a top-down grasp 1 cm off the blue
-    elephant's middle, whose palm then pressed the toy with 81 N at closing (the middle grasp:
-    no contact).
+    the reference at both ends), then the rest in `grasp_order`. A grasp whose chosen
+    representative fails `screen` is ranked with its other representative (the pose turned by
+    pi about the approach axis) if that passes. Computed lazily. Why screen the ranked ones: a
+    ranking that fills its places with grasps bound to fail spends the whole `max_grasps` budget
+    on them (tray seed 10: c_conf chose the pi-twin of every pink-plush grasp, and each twin put
+    the closing fingers into the wooden tray). Ranking across sites was tried and dropped: on
+    plate seed 2 it picked a top-down grasp 1 cm off the blue elephant's middle, whose palm then
+    pressed the toy with 81 N at closing (the middle grasp: no contact).
+
+    With `cfg.typical_endpoint_cost` set (the aligned modes: the reference's c_conf p99), a
+    ranked grasp with an endpoint above it is held back while up to `cfg.max_grasps` grasps that
+    follow in `grasp_order` are screened the same way: those that pass with both endpoints under
+    it come first, then the held ones by summed cost, then the rest unscreened. Why: the
+    preferred site can have one grasp (tray seed 12: the brown plush's only top-down middle
+    grasp costs 241 once its 11.4 candidate is withdrawn, joint 7 at 2.93 rad on the way up,
+    while the next grasp, 1 cm off the middle, costs -2.9 at the grasp and -3.1 at the place).
     """
     order = grasp_order(grasps)
+    if choose.cost is None or not order:
+        yield from _grasp_configs(T_world_obj, T_world_place, grasps, order, q_current, choose, cfg, clock)
+        return
+
+    def screened(g: int) -> PickPlaceConfigs | None:
+        t0 = time.perf_counter()
+        pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg)
+        if pp is not None and screen is not None and screen(pp) is not None:
+            other = (not pp.choices["grasp"].twin,)  # the grasp turned by pi, if it passes
+            pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg, other)
+            pp = pp if pp is not None and screen(pp) is None else None
+        clock.add("grasp_ik", t0)
+        return pp
+
+    head = _site_head(grasps)
     ranked: list[PickPlaceConfigs] = []
-    rest = order
-    if choose.cost is not None and order:
-        head = _site_head(grasps)
-        done = 0
-        for g in head:
-            if len(ranked) >= cfg.rank_grasps:
-                break
-            done += 1
-            t0 = time.perf_counter()
-            pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg)
-            if pp is not None and screen is not None and screen(pp) is not None:
-                other = (not pp.choices["grasp"].twin,)  # the grasp turned by pi, if it passes
-                pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg, other)
-                pp = pp if pp is not None and screen(pp) is None else None
-            clock.add("grasp_ik", t0)
-            if pp is not None:
-                ranked.append(pp)
-        ranked.sort(key=lambda pp: sum(float(c.cost[c.index]) for c in pp.choices.values()))
-        seen = set(head[:done])
-        rest = [g for g in order if g not in seen]
-    yield from ranked
-    for g in rest:
+    done = 0
+    for g in head:
+        if len(ranked) >= cfg.rank_grasps:
+            break
+        done += 1
+        pp = screened(g)
+        if pp is not None:
+            ranked.append(pp)
+    ranked.sort(key=_summed_cost)
+    rest = [g for g in order if g not in set(head[:done])]
+    ceiling = cfg.typical_endpoint_cost
+    if ceiling is None or not ranked or _worst_cost(ranked[0]) <= ceiling:
+        yield from ranked
+        yield from _grasp_configs(T_world_obj, T_world_place, grasps, rest, q_current, choose, cfg, clock)
+        return
+    held = [pp for pp in ranked if _worst_cost(pp) > ceiling]
+    yield from (pp for pp in ranked if _worst_cost(pp) <= ceiling)
+    for g in rest[: cfg.max_grasps]:
+        pp = screened(g)
+        if pp is not None and _worst_cost(pp) <= ceiling:
+            yield pp
+        elif pp is not None:
+            held.append(pp)
+    yield from sorted(held, key=_summed_cost)
+    later = rest[cfg.max_grasps :]
+    yield from _grasp_configs(T_world_obj, T_world_place, grasps, later, q_current, choose, cfg, clock)
+
+
+def _summed_cost(pp: PickPlaceConfigs) -> float:
+    return sum(float(c.cost[c.index]) for c in pp.choices.values())
+
+
+def _worst_cost(pp: PickPlaceConfigs) -> float:
+    return max(float(c.cost[c.index]) for c in pp.choices.values())
+
+
+def _grasp_configs(
+    T_world_obj: np.ndarray,
+    T_world_place: np.ndarray,
+    grasps: GraspSet,
+    order: list[int],
+    q_current: Tensor,
+    choose: EndpointChooser,
+    cfg: PlannerConfig,
+    clock: _Clock,
+) -> Iterator[PickPlaceConfigs]:
+    """`pick_place_configs` of the grasps `order`, lazily, skipping those without IK."""
+    for g in order:
         t0 = time.perf_counter()
         pp = pick_place_configs(T_world_obj, T_world_place, grasps, g, q_current, choose, cfg)
         clock.add("grasp_ik", t0)
