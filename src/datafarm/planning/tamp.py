@@ -955,10 +955,12 @@ def ordered_grasps(
     plate seed 2 it picked a top-down grasp 1 cm off the blue elephant's middle, whose palm then
     pressed the toy with 81 N at closing (the middle grasp: no contact).
 
-    With `cfg.typical_endpoint_cost` set (the aligned modes: the reference's c_conf p99), a
-    ranked grasp with an endpoint above it is held back while up to `cfg.max_grasps` grasps that
-    follow in `grasp_order` are screened the same way: those that pass with both endpoints under
-    it come first, then the held ones by summed cost, then the rest unscreened. Why: the
+    With `cfg.typical_endpoint_cost` set (the aligned modes: the reference's c_conf p99) and the
+    best-ranked grasp having an endpoint above it, the ranked grasps with such an endpoint are
+    held back while up to `cfg.max_grasps` grasps that follow in `grasp_order` are screened the
+    same way: those that pass with both endpoints under it come first, then the held ones by
+    summed cost, then the rest unscreened (lazily: the scan runs only once the ranked grasps
+    under the cost have been tried). Why: the
     preferred site can have one grasp (tray seed 12: the brown plush's only top-down middle
     grasp costs 241 once its 11.4 candidate is withdrawn, joint 7 at 2.93 rad on the way up,
     while the next grasp, 1 cm off the middle, costs -2.9 at the grasp and -3.1 at the place).
