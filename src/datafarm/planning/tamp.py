@@ -960,10 +960,10 @@ def ordered_grasps(
     held back while up to `cfg.max_grasps` grasps that follow in `grasp_order` are screened the
     same way: those that pass with both endpoints under it come first, then the held ones by
     summed cost, then the rest unscreened (lazily: the scan runs only once the ranked grasps
-    under the cost have been tried). Why: the
-    preferred site can have one grasp (tray seed 12: the brown plush's only top-down middle
-    grasp costs 241 once its 11.4 candidate is withdrawn, joint 7 at 2.93 rad on the way up,
-    while the next grasp, 1 cm off the middle, costs -2.9 at the grasp and -3.1 at the place).
+    under the cost have been tried). Why: the preferred site can have one grasp (tray seed 12:
+    the brown plush's only top-down middle grasp costs 241 once its 11.4 candidate is
+    withdrawn, joint 7 at 2.93 rad on the way up, while the next grasp, 1 cm off the middle,
+    costs -2.9 at the grasp and -3.1 at the place).
     """
     order = grasp_order(grasps)
     if choose.cost is None or not order:
@@ -991,7 +991,8 @@ def ordered_grasps(
         if pp is not None:
             ranked.append(pp)
     ranked.sort(key=_summed_cost)
-    rest = [g for g in order if g not in set(head[:done])]
+    seen = set(head[:done])
+    rest = [g for g in order if g not in seen]
     ceiling = cfg.typical_endpoint_cost
     if ceiling is None or not ranked or _worst_cost(ranked[0]) <= ceiling:
         yield from ranked
