@@ -271,13 +271,14 @@ def test_plan_validation() -> None:
             Station(), TimedPlan((ArmSegment(np.array([0.0, 0.5]), np.stack([HOME, HOME]), holding="ghost"),))
         )
     # The Hermite reference passes through the knots with the given velocities.
-    q, qd = seg.reference(seg.t[[0, 50, -1]])
+    q, qd, _ = seg.reference(seg.t[[0, 50, -1]])
     np.testing.assert_allclose(q, seg.q[[0, 50, -1]], atol=1e-12)
     assert seg.qd is not None
     np.testing.assert_allclose(qd, seg.qd[[0, 50, -1]], atol=1e-9)
     # Without velocities they are finite differences: two knots give the straight line.
     line = ArmSegment(np.array([0.0, 2.0]), np.stack([HOME, Q_NEAR]))
-    q_mid, qd_mid = line.reference(np.array([1.0, 5.0]))
+    q_mid, qd_mid, qdd_mid = line.reference(np.array([1.0, 5.0]))
+    np.testing.assert_allclose(qdd_mid, 0.0, atol=1e-12)  # a straight line at constant speed; clamped
     np.testing.assert_allclose(q_mid[0], (HOME + Q_NEAR) / 2, atol=1e-12)
     np.testing.assert_allclose(q_mid[1], Q_NEAR, atol=1e-12)  # clamped to the end
     np.testing.assert_allclose(qd_mid[0], (Q_NEAR - HOME) / 2, atol=1e-12)

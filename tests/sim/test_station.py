@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 import pytest
 from PIL import Image
@@ -16,6 +17,7 @@ from datafarm.sim.control import (
     gripper_position,
     impedance_torque,
 )
+from datafarm.sim.execute import min_jerk_segment
 from datafarm.sim.objects import CATALOG, get_kind
 from datafarm.sim.render import CameraRenderer, save_png, station_views, tile
 from datafarm.sim.station import (
@@ -172,6 +174,42 @@ def test_controller_tracks_moving_target() -> None:
         errors.append(np.abs(station.arm_q() - (HOME + amp * np.sin(w * (t + dt)))).max())
     assert max(errors[ctl.steps_for(0.5) :]) < 0.02  # rad, after the start-up transient
     assert np.all(station.arm_q() > LIMITS.q_min) and np.all(station.arm_q() < LIMITS.q_max)
+
+
+def test_inertial_torque_is_the_mass_matrix_product() -> None:
+    station = Station()
+    ctl = Controller(station)
+    ctl.hold(HOME + 0.2, 0.1)
+    qdd = np.array([1.0, -2.0, 0.5, 3.0, -1.0, 2.0, -4.0])
+    M = np.zeros((station.model.nv, station.model.nv))
+    mujoco.mj_fullM(station.model, station.data, M)
+    dof = station.arm_dof
+    np.testing.assert_allclose(ctl.inertial_torque(qdd), M[np.ix_(dof, dof)] @ qdd, rtol=1e-10, atol=1e-12)
+
+
+def _overshoot_after_fast_stop(feedforward: bool) -> float:
+    """Joint error (rad) at the end of a 0.5 s rest-to-rest move of 0.4 rad on every joint, and
+    the largest over the 0.3 s hold after it, the way an approach stops at its grasp pose."""
+    station = Station()
+    station.reset(HOME)
+    ctl = Controller(station, inertia_feedforward=feedforward)
+    seg = min_jerk_segment(HOME, HOME + 0.4, 0.5)
+    dt = station.model.opt.timestep
+    q, qd, qdd = seg.reference(dt * np.arange(1, ctl.steps_for(0.5) + 1))
+    for k in range(len(q)):
+        ctl.step(q[k], qd[k], qdd_d=qdd[k])
+    worst = 0.0
+    for _ in range(ctl.steps_for(0.3)):
+        ctl.step(q[-1])
+        worst = max(worst, float(np.abs(station.arm_q() - q[-1]).max()))
+    return worst
+
+
+def test_inertia_feedforward_removes_the_overshoot_of_a_fast_stop() -> None:
+    """Without M(q) qdd_d the arm runs past a fast stop (Polymetis's law); with it, it lands."""
+    without, with_ff = _overshoot_after_fast_stop(False), _overshoot_after_fast_stop(True)
+    assert without > 5e-3  # rad: ~cm at the TCP, what squashed a plush under the palm
+    assert with_ff < 0.1 * without
 
 
 def test_move_to_reaches_target() -> None:

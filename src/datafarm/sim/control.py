@@ -1,8 +1,8 @@
 """Joint-impedance control of the simulated Panda and position control of the 2F-85.
 
-The arm law is DROID's (Polymetis joint impedance): per joint
+The arm law is DROID's (Polymetis joint impedance) with an inertial feed-forward: per joint
 
-    tau = Kp (q_d - q) + Kd (qd_d - qd) + c(q, qd) + g(q),
+    tau = Kp (q_d - q) + Kd (qd_d - qd) + c(q, qd) + g(q) [+ M(q) qdd_d],
 
 where the Coriolis and gravity terms come from MuJoCo's `qfrc_bias`, clipped to the Franka
 torque limits (87 Nm joints 1-4, 12 Nm joints 5-7) and written to the torque motors
@@ -10,6 +10,14 @@ torque limits (87 Nm joints 1-4, 12 Nm joints 5-7) and written to the torque mot
 viscous joint damping (1 Nm s/rad, standing in for joint friction, which the real Franka
 compensates internally) is fed forward at the target velocity, d * qd_d; without it joint 7
 (Kp 50) lags 0.03 rad behind a 2 rad/s motion.
+
+The bracketed term is the inertial feed-forward M(q) qdd_d of the reference acceleration (MuJoCo's
+joint-space inertia, `mj_mulM`), so the law is the computed-torque form of joint impedance
+around the reference. Polymetis leaves that term out, and then a fast stop lags: the arm keeps
+going by about M qdd / Kp. Measured on sort seed 16 (datafarm mode), a retimed approach that
+stops in 0.54 s left the TCP 8.9 mm under its grasp pose without it. The palm pressed the
+plush with 105 N. With the feed-forward the error is 0.1 mm and the plan runs to its end.
+`inertia_feedforward=False` gives Polymetis's law.
 
 The default gains are those of franka_ros's joint impedance example (stiffer than
 Polymetis's defaults): with exact gravity compensation in simulation they track planned
@@ -81,23 +89,49 @@ def gripper_position(station: Station) -> float:
 class Controller:
     """Steps one station's physics under joint impedance toward a target and a gripper command."""
 
-    def __init__(self, station: Station, gains: ImpedanceGains | None = None) -> None:
+    def __init__(
+        self, station: Station, gains: ImpedanceGains | None = None, inertia_feedforward: bool = True
+    ) -> None:
         self.station = station
         self.gains = gains or ImpedanceGains()
+        self.inertia_feedforward = inertia_feedforward
         model = station.model
         self._arm_act = np.array([model.actuator(name).id for name in ARM_ACTUATORS])
         self._grip_act = model.actuator(GRIPPER_ACTUATOR).id
         self._damping = model.dof_damping[station.arm_dof].copy()  # (7,)
+        self._acc = np.zeros(model.nv)  # (nv,) scratch: the reference acceleration, arm dofs only
+        self._force = np.zeros(model.nv)  # (nv,) scratch: M(q) times it
         self.gripper_command = 0.0
 
-    def step(self, q_d: np.ndarray, qd_d: np.ndarray | None = None, n: int = 1) -> None:
-        """`n` physics steps toward joint target q_d (7,) with velocity target qd_d (7,) (default 0)."""
+    def inertial_torque(self, qdd_d: np.ndarray) -> np.ndarray:
+        """M(q) qdd_d on the arm joints (7,): the torque that gives the arm the reference
+        acceleration qdd_d (7,) with the rest of the model at rest. M is MuJoCo's joint-space
+        inertia of the last physics step (the arm's block carries the gripper's inertia)."""
+        st = self.station
+        self._acc[st.arm_dof] = qdd_d
+        mujoco.mj_mulM(st.model, st.data, self._force, self._acc)
+        return self._force[st.arm_dof].copy()
+
+    def step(
+        self,
+        q_d: np.ndarray,
+        qd_d: np.ndarray | None = None,
+        n: int = 1,
+        qdd_d: np.ndarray | None = None,
+    ) -> None:
+        """`n` physics steps toward joint target q_d (7,) with velocity target qd_d (7,) and
+        acceleration qdd_d (7,) (both default 0)."""
         st, m, d = self.station, self.station.model, self.station.data
         q_d = _check_q(q_d, "q_d")
         qd_d = np.zeros(7) if qd_d is None else _check_q(qd_d, "qd_d")
+        qdd = None if qdd_d is None else _check_q(qdd_d, "qdd_d")
+        if not self.inertia_feedforward:
+            qdd = None
         d.ctrl[self._grip_act] = gripper_ctrl(self.gripper_command)
         for _ in range(n):
             bias = d.qfrc_bias[st.arm_dof] + self._damping * qd_d
+            if qdd is not None:
+                bias = bias + self.inertial_torque(qdd)
             d.ctrl[self._arm_act] = impedance_torque(st.arm_q(), st.arm_qd(), q_d, qd_d, bias, self.gains)
             mujoco.mj_step(m, d)
 
@@ -114,9 +148,10 @@ class Controller:
         q1 = _check_q(q_target, "q_target")
         dt = self.station.model.opt.timestep
         n = max(1, self.steps_for(duration))
+        T = n * dt
         for i in range(1, n + 1):
-            s, ds = _min_jerk(i / n)
-            self.step(q0 + s * (q1 - q0), ds / (n * dt) * (q1 - q0))
+            s, ds, dds = _min_jerk(i / n)
+            self.step(q0 + s * (q1 - q0), ds / T * (q1 - q0), qdd_d=dds / T**2 * (q1 - q0))
         self.hold(q1, settle)
 
     def set_gripper(self, position: float, seconds: float = 0.0, q_d: np.ndarray | None = None) -> None:
@@ -130,9 +165,13 @@ class Controller:
         return round(seconds / self.station.model.opt.timestep)
 
 
-def _min_jerk(u: float) -> tuple[float, float]:
-    """Minimum-jerk profile s(u) = 10u^3 - 15u^4 + 6u^5 and its derivative ds/du, u in [0, 1]."""
-    return 10 * u**3 - 15 * u**4 + 6 * u**5, 30 * u**2 - 60 * u**3 + 30 * u**4
+def _min_jerk(u: float) -> tuple[float, float, float]:
+    """Minimum-jerk profile s(u) = 10u^3 - 15u^4 + 6u^5 and its derivatives ds/du, d2s/du2, u in [0, 1]."""
+    return (
+        10 * u**3 - 15 * u**4 + 6 * u**5,
+        30 * u**2 - 60 * u**3 + 30 * u**4,
+        60 * u - 180 * u**2 + 120 * u**3,
+    )
 
 
 def _check_q(q: np.ndarray, name: str) -> np.ndarray:

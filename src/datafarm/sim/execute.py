@@ -18,10 +18,11 @@ segment at rest. `min_jerk_segment` builds such a segment between two configurat
 
 `execute` resets the station to the plan's start, holds still for `preroll` seconds (objects
 settle, not recorded), then tracks the reference at the physics rate (2 ms) with the station's
-joint-impedance `Controller`, records a frame every 1/15 s (the physics step nearest k / 15 s;
-with a 2 ms step a frame is at most 1 ms off its nominal time) and holds `final_hold` seconds
-at the end (recorded, so that placed objects come to rest before the rubric reads the last
-frame). Every `check_every` physics steps it checks for execution failures and stops at the
+joint-impedance `Controller` (the reference acceleration fed forward through the arm's
+inertia unless `ExecutionConfig.inertia_feedforward` is off), records a frame every 1/15 s
+(the physics step nearest k / 15 s; with a 2 ms step a frame is at most 1 ms off its nominal
+time) and holds `final_hold` seconds at the end (recorded, so that placed objects come to rest
+before the rubric reads the last frame). Every `check_every` physics steps it checks for execution failures and stops at the
 first one:
 
 * `tracking`: some joint is more than `tracking_error_max` from the reference;
@@ -114,12 +115,14 @@ class ArmSegment:
     def duration(self) -> float:
         return float(self.t[-1])
 
-    def reference(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Reference positions and velocities at `times` (N,) (clamped to [0, duration]): (N, 7) each."""
+    def reference(self, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Reference positions, velocities and accelerations at `times` (N,) (clamped to
+        [0, duration]; the acceleration is 0 where clamped): (N, 7) each."""
         qd = np.gradient(self.q, self.t, axis=0) if self.qd is None else self.qd  # (K, 7)
         spline = CubicHermiteSpline(self.t, self.q, qd, axis=0)
         s = np.clip(times, 0.0, self.duration)
-        return spline(s), spline(s, 1)
+        inside = ((times >= 0.0) & (times <= self.duration))[:, None]  # (N, 1)
+        return spline(s), spline(s, 1), np.where(inside, spline(s, 2), 0.0)
 
 
 @dataclass(frozen=True)
@@ -192,7 +195,8 @@ def min_jerk_segment(
 
 @dataclass(frozen=True)
 class ExecutionConfig:
-    """Executor settings (seconds, radians, newtons)."""
+    """Executor settings (seconds, radians, newtons). inertia_feedforward: add M(q) qdd of the
+    reference to the arm law (`datafarm.sim.control`); False gives Polymetis's law."""
 
     preroll: float = 0.5
     final_hold: float = 0.4
@@ -203,6 +207,7 @@ class ExecutionConfig:
     drop_checks: int = 3
     reset: bool = True
     gains: ImpedanceGains = field(default_factory=ImpedanceGains)
+    inertia_feedforward: bool = True
 
     def __post_init__(self) -> None:
         if self.preroll < 0.0 or self.final_hold < 0.0:
@@ -315,12 +320,19 @@ class _Run:
             self.rec.capture(self.t, self.ctl.gripper_command)
 
     def track(
-        self, q_ref: np.ndarray, qd_ref: np.ndarray, step: int, label: str, holding: str | None
+        self,
+        q_ref: np.ndarray,
+        qd_ref: np.ndarray,
+        step: int,
+        label: str,
+        holding: str | None,
+        qdd_ref: np.ndarray | None = None,
     ) -> None:
-        """Follow the reference q_ref, qd_ref (N, 7), one physics step per row, checking as it goes."""
+        """Follow the reference q_ref, qd_ref, qdd_ref (N, 7) (qdd_ref None: at rest), one physics
+        step per row, checking as it goes."""
         self.error[step] = np.nan_to_num(self.error[step])
         for k in range(q_ref.shape[0]):
-            self.ctl.step(q_ref[k], qd_ref[k])
+            self.ctl.step(q_ref[k], qd_ref[k], qdd_d=None if qdd_ref is None else qdd_ref[k])
             self.n += 1
             err = np.abs(q_ref[k] - self.st.arm_q())  # (7,)
             self.error[step] = max(self.error[step], float(err.max()))
@@ -358,9 +370,9 @@ class _Run:
 
     def arm(self, step: int, seg: ArmSegment) -> None:
         N = max(1, int(np.ceil(seg.duration / self.dt - 1e-9)))
-        q_ref, qd_ref = seg.reference(self.dt * np.arange(1, N + 1))
+        q_ref, qd_ref, qdd_ref = seg.reference(self.dt * np.arange(1, N + 1))
         self._missing = 0
-        self.track(q_ref, qd_ref, step, seg.label, seg.holding)
+        self.track(q_ref, qd_ref, step, seg.label, seg.holding, qdd_ref)
 
     def hold(self, step: int, seconds: float, label: str, holding: str | None) -> None:
         N = round(seconds / self.dt)
@@ -399,7 +411,7 @@ def execute(
     _validate_objects(plan, station)
     if cfg.reset:
         station.reset(plan.q_start)
-    ctl = Controller(station, cfg.gains)
+    ctl = Controller(station, cfg.gains, cfg.inertia_feedforward)
     ctl.hold(plan.q_start, cfg.preroll)
     with Recorder(station, instruction, source, recorder) as rec:
         run = _Run(station, ctl, rec, cfg, len(plan.steps) + 1)
