@@ -7,7 +7,10 @@ at 500 Hz, joint-impedance control, failure checks, the 15 Hz state and the rubr
 the three 180 x 320 cameras, and without images again (the faster of the two baselines counts:
 the machine is shared). Figures are wall seconds per simulated second, split into physics
 (everything but capturing frames), capture without rendering, and rendering, plus the ratio of
-the rendered run's wall time to the baseline's and the render time per camera frame.
+the rendered run's wall time to the baseline's and the render time per camera frame. The
+feed-forward's cost is the physics time of the `--quick` plan with the inertial feed-forward
+against Polymetis's law without it, each the faster of two runs. (The whole plan fails without
+the feed-forward: its 1 s approach ends low and the palm presses the toy with 124 N at the close.)
 
     .venv/bin/python bench/bench_execute.py
     .venv/bin/python bench/bench_execute.py --quick
@@ -21,7 +24,14 @@ import numpy as np
 import torch
 
 from datafarm.robot import HOME, ik
-from datafarm.sim.execute import ExecutionResult, GripperStep, TimedPlan, execute, min_jerk_segment
+from datafarm.sim.execute import (
+    ExecutionConfig,
+    ExecutionResult,
+    GripperStep,
+    TimedPlan,
+    execute,
+    min_jerk_segment,
+)
 from datafarm.sim.objects import PlushToy, get_kind
 from datafarm.sim.recorder import RecorderConfig
 from datafarm.sim.station import PAD_LENGTH, Station, pad_tip_depth
@@ -89,6 +99,12 @@ def run(quick: bool = False) -> dict[str, float]:
     full = execute(station, plan, recorder=RecorderConfig(images=True))
     base = min(base, execute(station, plan, recorder=no_images), key=lambda r: r.wall_seconds)
     assert base.ok and full.ok, (base.failure, full.failure)
+    short = pick_plan(station, quick=True)
+    runs = {"ff": ExecutionConfig(), "plain": ExecutionConfig(inertia_feedforward=False)}
+    physics = {
+        k: min(execute(station, short, config=c, recorder=no_images).physics_seconds for _ in range(2))
+        for k, c in runs.items()
+    }
     frames = full.recording.num_frames
     out = {f"no_images_{k}": v for k, v in _split(base).items()}
     out |= {f"images_{k}": v for k, v in _split(full).items()}
@@ -97,6 +113,7 @@ def run(quick: bool = False) -> dict[str, float]:
         "frames": float(frames),
         "render_ms_per_camera_frame": 1e3 * full.render_seconds / (3 * frames),
         "images_vs_no_images_wall_ratio": full.wall_seconds / base.wall_seconds,
+        "feedforward_vs_polymetis_physics_ratio": physics["ff"] / physics["plain"],
         "realtime_factor_no_images": base.sim_seconds / base.wall_seconds,
         "realtime_factor_images": full.sim_seconds / full.wall_seconds,
     }
