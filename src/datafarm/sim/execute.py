@@ -22,8 +22,8 @@ joint-impedance `Controller` (the reference acceleration fed forward through the
 inertia unless `ExecutionConfig.inertia_feedforward` is off), records a frame every 1/15 s
 (the physics step nearest k / 15 s; with a 2 ms step a frame is at most 1 ms off its nominal
 time) and holds `final_hold` seconds at the end (recorded, so that placed objects come to rest
-before the rubric reads the last frame). Every `check_every` physics steps it checks for execution failures and stops at the
-first one:
+before the rubric reads the last frame). Every `check_every` physics steps it checks for
+execution failures and stops at the first one:
 
 * `tracking`: some joint is more than `tracking_error_max` from the reference;
 * `collision`: a contact of the robot with the table or the floor pushes harder than
