@@ -10,7 +10,7 @@ the machine is shared). Figures are wall seconds per simulated second, split int
 the rendered run's wall time to the baseline's and the render time per camera frame. The
 feed-forward's cost is the physics time of the `--quick` plan with the inertial feed-forward
 against Polymetis's law without it, each the faster of two runs. (The whole plan fails without
-the feed-forward: its 1 s approach ends low and the palm presses the toy with 124 N at the close.)
+the feed-forward: the palm presses the toy with 124 N at the close.)
 
     .venv/bin/python bench/bench_execute.py
     .venv/bin/python bench/bench_execute.py --quick

@@ -188,8 +188,8 @@ def test_inertial_torque_is_the_mass_matrix_product() -> None:
 
 
 def _overshoot_after_fast_stop(feedforward: bool) -> float:
-    """Joint error (rad) at the end of a 0.5 s rest-to-rest move of 0.4 rad on every joint, and
-    the largest over the 0.3 s hold after it, the way an approach stops at its grasp pose."""
+    """The largest joint error (rad) over the 0.3 s hold after a 0.5 s rest-to-rest move of
+    0.4 rad on every joint: an approach stopping at its grasp pose."""
     station = Station()
     station.reset(HOME)
     ctl = Controller(station, inertia_feedforward=feedforward)
