@@ -29,6 +29,7 @@ Gripper position follows DROID: 0 = open, 1 = closed. The 2F-85 actuator takes 0
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TypeVar
 
 import mujoco
 import numpy as np
@@ -37,6 +38,7 @@ from datafarm.errors import InputError
 from datafarm.robot.model import ARM_ACTUATORS, GRIPPER_ACTUATOR
 from datafarm.sim.station import Station
 
+ArrayOrFloat = TypeVar("ArrayOrFloat", float, np.ndarray)
 TORQUE_LIMITS = np.array([87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0])  # (7,) Nm, Franka datasheet
 GRIPPER_CTRL_MAX = 255.0
 DRIVER_JOINT = "right_driver_joint"
@@ -150,7 +152,7 @@ class Controller:
         n = max(1, self.steps_for(duration))
         T = n * dt
         for i in range(1, n + 1):
-            s, ds, dds = _min_jerk(i / n)
+            s, ds, dds = min_jerk(i / n)
             self.step(q0 + s * (q1 - q0), ds / T * (q1 - q0), qdd_d=dds / T**2 * (q1 - q0))
         self.hold(q1, settle)
 
@@ -165,8 +167,9 @@ class Controller:
         return round(seconds / self.station.model.opt.timestep)
 
 
-def _min_jerk(u: float) -> tuple[float, float, float]:
-    """Minimum-jerk profile s(u) = 10u^3 - 15u^4 + 6u^5 and its derivatives ds/du, d2s/du2, u in [0, 1]."""
+def min_jerk(u: ArrayOrFloat) -> tuple[ArrayOrFloat, ArrayOrFloat, ArrayOrFloat]:
+    """Minimum-jerk profile s(u) = 10u^3 - 15u^4 + 6u^5 and its derivatives ds/du, d2s/du2, u in
+    [0, 1] (a float or an array of any shape)."""
     return (
         10 * u**3 - 15 * u**4 + 6 * u**5,
         30 * u**2 - 60 * u**3 + 30 * u**4,

@@ -48,7 +48,7 @@ from scipy.interpolate import CubicHermiteSpline
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.robot.limits import LIMITS
-from datafarm.sim.control import Controller, ImpedanceGains
+from datafarm.sim.control import Controller, ImpedanceGains, min_jerk
 from datafarm.sim.recorder import (
     ARM,
     FLOOR,
@@ -187,8 +187,8 @@ def min_jerk_segment(
     n = max(2, int(np.ceil(duration * rate)) + 1)
     t = np.linspace(0.0, duration, n)  # (K,)
     u = t / duration
-    s = 10 * u**3 - 15 * u**4 + 6 * u**5
-    ds = (30 * u**2 - 60 * u**3 + 30 * u**4) / duration
+    s, ds_du, _ = min_jerk(u)
+    ds = ds_du / duration
     dq = np.asarray(q1, dtype=float) - np.asarray(q0, dtype=float)
     return ArmSegment(t, q0 + s[:, None] * dq, label, holding, ds[:, None] * dq)
 
