@@ -20,6 +20,7 @@ from datafarm.align.retime import (
     arc_length_path,
     c_traj_of_frames,
     check_candidates,
+    executed_limit_ratios,
     executed_sample_count,
     frame_counts,
     frame_groups,
@@ -27,6 +28,7 @@ from datafarm.align.retime import (
     group_rows,
     group_width,
     initial_durations,
+    junction_samples,
     junction_speeds,
     limit_penalty,
     limit_ratio_samples,
@@ -37,6 +39,7 @@ from datafarm.align.retime import (
     retime,
     retiming_objective,
     spline_accelerations,
+    spline_limit_ratios,
     split_strokes,
     time_fractions,
     time_scaling,
@@ -546,6 +549,55 @@ def test_junction_speeds_are_interval_speeds_and_get_the_boundary_penalty() -> N
     assert float(extra[1]) == pytest.approx(0.0, abs=1e-9)
     with pytest.raises(InputError, match="junction indices"):
         arc_length_path([stroke], junctions=[[0]])
+
+
+def test_a_candidate_passes_only_if_each_piece_between_its_junctions_does() -> None:
+    """Samples whose acceleration jumps from -4 to +8 rad/s^2 just before the cut at sample 50:
+    the whole row's spline smooths the jump (0.59 of the limit), the spline of the piece after
+    the cut extrapolates it from its not-a-knot end (1.01). The check takes the worst piece."""
+    dt, t = 0.01, np.arange(101) * 0.01
+    a1, a2, tj = -4.0, 8.0, 0.485
+    q = np.zeros((101, 7))
+    q[:, 0] = np.where(
+        t < tj, 0.5 * a1 * t**2, 0.5 * a1 * tj**2 + a1 * tj * (t - tj) + 0.5 * a2 * (t - tj) ** 2
+    )
+    whole = spline_limit_ratios(q, dt, LIMITS, 0.002)
+    pieces = [spline_limit_ratios(x, dt, LIMITS, 0.002) for x in (q[:51], q[50:])]
+    assert whole[1] < 0.6 and max(p[1] for p in pieces) > 1.0
+    rows, n = torch.tensor(q)[None].repeat(2, 1, 1), torch.tensor([101, 101])
+    v, a = executed_limit_ratios(rows, n, dt, LIMITS, 0.002, torch.tensor([[50], [-1]]))
+    assert float(a[0]) == pytest.approx(max(whole[1], *(p[1] for p in pieces)))
+    assert float(a[1]) == pytest.approx(whole[1])  # no junction: the whole row only
+    assert float(v[0]) == pytest.approx(max(whole[0], *(p[0] for p in pieces)))
+
+
+def test_retimed_stroke_names_its_junction_samples_and_each_piece_is_within_the_limits() -> None:
+    """A stroke of three planner segments: the junction samples lie where the retimed path
+    passes the junction waypoints, in order, and each piece between them (checked alone, as
+    the planner checks it) is within the accept ratio."""
+    rng = np.random.default_rng(12)
+    a = smooth_stroke(rng, 40, 0.5)
+    b = a[-1] + np.linspace(0.0, 1.0, 30)[:, None] * rng.normal(0.0, 0.1, 7)
+    c = b[-1] + np.sin(np.linspace(0.0, np.pi / 2, 30))[:, None] * rng.normal(0.0, 0.3, 7)
+    stroke = np.concatenate([a, b[1:], c[1:]])
+    at = [len(a) - 1, len(a) + len(b) - 2]
+    cfg = RetimeConfig(iterations=10, n_candidates=4, nominal_speed=1.2)
+    (out,) = retime([stroke], _random_cost(5, torch.float64), cfg, junctions=[at])
+    cuts = list(out.junction_samples)
+    assert len(cuts) == 2 and 0 < cuts[0] < cuts[1] < len(out.q) - 1
+    step = np.linalg.norm(np.diff(out.q, axis=0), axis=1).max()  # largest move per control step
+    for k, j in zip(cuts, at, strict=True):
+        assert np.linalg.norm(out.q[k] - stroke[j]) <= step
+    for lo, hi in itertools.pairwise([0, *cuts, len(out.q) - 1]):
+        v_ratio, a_ratio = executed_ratios(out.t[lo : hi + 1] - out.t[lo], out.q[lo : hi + 1])
+        assert max(v_ratio, a_ratio) <= cfg.accept_ratio + 1e-9
+    path = arc_length_path([stroke], junctions=[at])
+    theta = torch.zeros(1, 64, dtype=torch.float64)
+    none = arc_length_path([stroke])
+    assert int(junction_samples(theta, torch.tensor([2.0]), none, 0.01).shape[1]) == 0
+    assert junction_samples(theta, torch.tensor([2.0]), path, 0.01).tolist()[0] == [
+        round(200 * float(s)) for s in path.junctions[0]
+    ]  # constant path speed: sample k at arc length k / 200
 
 
 def test_batched_strokes_equal_one_at_a_time() -> None:

@@ -10,7 +10,7 @@ import pytest
 from datafarm.errors import ConfigError, InputError
 from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode, planner_hooks
-from datafarm.planning.tamp import PlannerConfig, blend_corners, join_segments, split_at, stroke_groups
+from datafarm.planning.tamp import PlannerConfig, blend_corners, join_segments, stroke_groups
 from datafarm.robot import HOME
 from datafarm.sim.execute import ArmSegment, GripperStep
 
@@ -68,15 +68,6 @@ def test_join_shares_the_junction_sample_and_offsets_time() -> None:
     assert q.shape == (31, 7) and t.shape == (31,)
     assert np.all(np.diff(t) > 0) and t[-1] == pytest.approx(2.0)
     np.testing.assert_allclose(q[10], a.q[-1])
-
-
-def test_split_at_finds_each_junction_in_order() -> None:
-    q = np.zeros((101, 7))
-    q[:, 0] = np.concatenate([np.linspace(0, 1, 51), np.linspace(1, 0.2, 51)[1:]])  # out and back
-    junction = np.zeros(7)
-    junction[0] = 0.6
-    # 0.6 is passed twice; the first passage after the start is taken, then the next after it
-    assert split_at(q, [junction, junction]) == [30, 75]
 
 
 def test_boundary_speeds_of_a_constant_speed_move() -> None:

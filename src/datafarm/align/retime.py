@@ -66,12 +66,14 @@ uniform slow-down, which only lowers speeds and accelerations), it is sampled at
 and checked the way it will be executed and re-checked by the planner: a cubic spline through
 the control samples, velocities and accelerations by finite differences on a 2 ms grid
 (`executed_limit_ratios`; the finite differences of the 0.01 s samples themselves read the
-spline's acceleration peaks up to ~1.5x too low). It is rejected over `accept_ratio` (0.95) of
-a limit, which leaves headroom for the planner's check of each segment piece (a spline fitted
-to a piece differs near the piece's ends). Survivors are sampled at exactly 15 Hz and ranked by
-c_traj; the lowest is returned. If none survives, the candidate of lowest c_traj is slowed down
-uniformly (tau multiplied by max(velocity ratio, sqrt(acceleration ratio)) / accept_ratio times
-`fallback_growth`) until it passes, so a limit-violating trajectory is never returned.
+spline's acceleration peaks up to ~1.5x too low), over the whole stroke and over each piece
+between the control samples nearest its junctions (`junction_samples`; the planner splits the
+stroke there and fits each piece a spline of its own, which differs near the piece's ends). It
+is rejected over `accept_ratio` (0.95) of a limit. Survivors are sampled at exactly 15 Hz and
+ranked by c_traj; the lowest is returned with its junction samples. If none survives, the
+candidate of lowest c_traj is slowed down uniformly (tau multiplied by max(velocity ratio,
+sqrt(acceleration ratio)) / accept_ratio times `fallback_growth`) until it passes, so a
+limit-violating trajectory is never returned.
 """
 
 from __future__ import annotations
@@ -712,7 +714,8 @@ def control_samples(
 
 
 class CandidateCheck(NamedTuple):
-    """Candidates with durations rounded to control steps, their limit ratios and 15 Hz c_traj, each (B,)."""
+    """Candidates with durations rounded to control steps, their limit ratios and 15 Hz c_traj,
+    each (B,), and the control sample at each junction, cuts (B, J) int64 (-1: no junction)."""
 
     tau: Tensor
     v_ratio: Tensor
@@ -720,6 +723,7 @@ class CandidateCheck(NamedTuple):
     c_traj: Tensor
     v_start: Tensor
     v_end: Tensor
+    cuts: Tensor
     accept: float = 1.0
 
     @property
@@ -728,22 +732,54 @@ class CandidateCheck(NamedTuple):
         return ok & torch.isfinite(self.c_traj)
 
 
+def junction_samples(theta: Tensor, tau: Tensor, path: ArcLengthPath, dt: float) -> Tensor:
+    """Control sample (B, J) int64 nearest each junction's arc length (`path.junctions`) on rows
+    whose tau (B,) is a whole number of steps of dt; -1 where a row has no junction. A cut is
+    kept off the ends (1 .. n - 2), so each piece between cuts has at least two samples."""
+    t, _, n = control_samples(theta, tau, path, dt)
+    s = time_scaling(theta, tau, t)  # (B, N), padding repeats s = 1
+    gap = (s[:, :, None] - path.junctions[:, None, :]).abs()  # (B, N, J)
+    k = torch.nan_to_num(gap, nan=0.0).argmin(dim=1)  # (B, J)
+    k = torch.minimum(k.clamp_min(1), (n - 2).clamp_min(1)[:, None])
+    return torch.where(torch.isnan(path.junctions), -1, k)
+
+
+def spline_limit_ratios(
+    q: np.ndarray, dt: float, limits: JointLimits, check_dt: float
+) -> tuple[float, float]:
+    """Peak |v| / v_max and |a| / a_max of control samples q (K, 7), spaced dt, as the planner's
+    checker reads them: a cubic spline through the samples and finite differences on its uniform
+    grid of spacing <= check_dt (`datafarm.planning.feasibility.derivative_grid`)."""
+    _, qs, h = derivative_grid(TimedTrajectory(np.arange(len(q)) * dt, q), check_dt, "cubic")
+    v = np.diff(qs, axis=0) / h
+    a = np.diff(v, axis=0) / h
+    v_ratio = float((np.abs(v) / limits.v_max).max()) if len(v) else 0.0
+    a_ratio = float((np.abs(a) / limits.a_max).max()) if len(a) else 0.0
+    return v_ratio, a_ratio
+
+
 def executed_limit_ratios(
-    q: Tensor, n: Tensor, dt: float, limits: JointLimits, check_dt: float
+    q: Tensor, n: Tensor, dt: float, limits: JointLimits, check_dt: float, cuts: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """Peak |v| / v_max and |a| / a_max (B,) of rows of control samples q (B, N, 7) (n (B,)
-    valid, spaced dt) as the executor runs them: the planner checker's cubic spline through the
-    samples and finite differences on its uniform grid of spacing <= check_dt
-    (`datafarm.planning.feasibility.derivative_grid`)."""
+    valid, spaced dt), over the whole row and over each piece between its cuts (B, J) (control
+    sample indices, -1: none; `junction_samples`).
+
+    The planner splits a retimed stroke at its junctions and checks (and the executor runs) each
+    piece with a spline of its own (`spline_limit_ratios`), whose not-a-knot ends read the
+    acceleration at a junction differently from the whole stroke's spline; a candidate therefore
+    passes only if every piece does.
+    """
     q_np, n_np = q.detach().cpu().double().numpy(), n.cpu().numpy()
+    cuts_np = cuts.cpu().numpy() if cuts is not None else np.full((len(q_np), 0), -1)
     v_out, a_out = np.zeros(len(q_np)), np.zeros(len(q_np))
-    for b, (rows, k) in enumerate(zip(q_np, n_np, strict=True)):
-        traj = TimedTrajectory(np.arange(k) * dt, rows[:k])
-        _, qs, h = derivative_grid(traj, check_dt, "cubic")
-        v = np.diff(qs, axis=0) / h
-        a = np.diff(v, axis=0) / h
-        v_out[b] = (np.abs(v) / limits.v_max).max() if len(v) else 0.0
-        a_out[b] = (np.abs(a) / limits.a_max).max() if len(a) else 0.0
+    for b, (rows, k, c) in enumerate(zip(q_np, n_np, cuts_np, strict=True)):
+        bounds = [0, *sorted(int(x) for x in c if x >= 0), int(k) - 1]
+        runs = [rows[:k]] + (
+            [rows[lo : hi + 1] for lo, hi in itertools.pairwise(bounds)] if len(bounds) > 2 else []
+        )
+        ratios = np.array([spline_limit_ratios(r, dt, limits, check_dt) for r in runs if len(r) >= 2])
+        v_out[b], a_out[b] = ratios.max(axis=0) if len(ratios) else (0.0, 0.0)
     return torch.from_numpy(v_out).to(q.dtype), torch.from_numpy(a_out).to(q.dtype)
 
 
@@ -751,15 +787,18 @@ def executed_limit_ratios(
 def check_candidates(
     theta: Tensor, tau: Tensor, path: ArcLengthPath, model: CostModel, config: RetimeConfig, v_grip: float
 ) -> CandidateCheck:
-    """Round each candidate's tau up to control steps, check its limits as executed
-    (`executed_limit_ratios`), score c_traj at 15 Hz."""
+    """Round each candidate's tau up to control steps, check its limits as executed, whole and
+    piece by piece between its junctions (`executed_limit_ratios`), score c_traj at 15 Hz."""
     tau_r = round_up_duration(tau, config.control_dt)
     _, q, n = control_samples(theta, tau_r, path, config.control_dt)
-    v_ratio, a_ratio = executed_limit_ratios(q, n, config.control_dt, _scaled_limits(config), config.check_dt)
+    cuts = junction_samples(theta, tau_r, path, config.control_dt)
+    v_ratio, a_ratio = executed_limit_ratios(
+        q, n, config.control_dt, _scaled_limits(config), config.check_dt, cuts
+    )
     terms = retiming_objective(theta, tau_r, path, model, config.lambda_boundary, v_grip, config.fs)
     return CandidateCheck(
         tau_r, v_ratio.to(tau.device), a_ratio.to(tau.device), terms.c_traj, terms.v_start, terms.v_end,
-        config.accept_ratio,
+        cuts, config.accept_ratio,
     )  # fmt: skip
 
 
@@ -829,7 +868,9 @@ class RetimeRecord:
 class RetimedStroke:
     """A retimed stroke: t (T,) from 0 at control_dt and q (T, 7); t15 (N,), q15 (N, 7) at the
     15 Hz frames k / 15 (plus the end when it falls between); alpha (M,) the chosen time
-    fractions; record: `RetimeRecord`."""
+    fractions; record: `RetimeRecord`; junction_samples: the index into t of each junction
+    passed to `retime`, in order (the samples where the stroke splits into its planner segments,
+    each piece within the limits on its own)."""
 
     t: np.ndarray
     q: np.ndarray
@@ -837,6 +878,7 @@ class RetimedStroke:
     q15: np.ndarray
     alpha: np.ndarray
     record: RetimeRecord
+    junction_samples: tuple[int, ...] = ()
 
     @property
     def duration(self) -> float:
@@ -906,7 +948,7 @@ class Choice(NamedTuple):
 
 def _row(check: CandidateCheck, r: int) -> CandidateCheck:
     c, k = check, slice(r, r + 1)
-    rows = (c.tau[k], c.v_ratio[k], c.a_ratio[k], c.c_traj[k], c.v_start[k], c.v_end[k])
+    rows = (c.tau[k], c.v_ratio[k], c.a_ratio[k], c.c_traj[k], c.v_start[k], c.v_end[k], c.cuts[k])
     return CandidateCheck(*rows, accept=c.accept)
 
 
@@ -994,4 +1036,5 @@ def _finish(
         fallback=choice.fallback, seconds=seconds,
     )  # fmt: skip
     alpha = time_fractions(choice.theta)[0].double().cpu().numpy()
-    return RetimedStroke(t=t, q=q, t15=t15, q15=q15, alpha=alpha, record=record)
+    cuts = tuple(int(k) for k in check.cuts[0].tolist() if k >= 0)
+    return RetimedStroke(t=t, q=q, t15=t15, q15=q15, alpha=alpha, record=record, junction_samples=cuts)

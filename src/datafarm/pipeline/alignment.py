@@ -126,11 +126,11 @@ def make_retimer(model: ReferenceModel, config: RetimeConfig, clock: OperatorClo
 
     def retimer(
         paths: list[np.ndarray], times: list[np.ndarray], junctions: list[list[int]]
-    ) -> list[tuple[np.ndarray, np.ndarray, dict]]:
+    ) -> list[tuple[np.ndarray, np.ndarray, list[int], dict]]:
         t0 = time.perf_counter()
         out = retime(paths, model, config, times=times, junctions=junctions)
         clock.seconds["retime"] += time.perf_counter() - t0
-        return [(r.t, r.q, r.record.to_dict()) for r in out]
+        return [(r.t, r.q, list(r.junction_samples), r.record.to_dict()) for r in out]
 
     return retimer
 

@@ -71,7 +71,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from datafarm.errors import ConfigError
+from datafarm.errors import ConfigError, PlanningError
 from datafarm.planning.endpoints import (
     CostFn,
     EndpointChoice,
@@ -129,12 +129,13 @@ from datafarm.tasks.scenes import SceneSpec
 FAILURE_REASONS = ("no skeleton", "no placement", "no IK", "motion failure")
 STAGES = ("skeleton", "placement", "grasp_ik", "motion", "timing_check", "retime")
 
-# retimer(paths, times) -> [(t (K,), q (K, 7), record)]: one timed trajectory per stroke (a path
-# (n_i, 7) from one gripper event to the next, with its raw times (n_i,)), at the control rate.
-# retimer(paths, times, junctions) -> per stroke (t, q, record); junctions: per stroke, the
-# waypoint indices where its planner segments meet.
+# retimer(paths, times, junctions) -> [(t (K,), q (K, 7), cuts, record)]: one timed trajectory
+# per stroke (a path (n_i, 7) from one gripper event to the next, with its raw times (n_i,)), at
+# the control rate; junctions: per stroke, the waypoint indices where its planner segments meet;
+# cuts: the sample index into t of each of those junctions, where the stroke is split back.
 Retimer = Callable[
-    [list[np.ndarray], list[np.ndarray], list[list[int]]], list[tuple[np.ndarray, np.ndarray, dict]]
+    [list[np.ndarray], list[np.ndarray], list[list[int]]],
+    list[tuple[np.ndarray, np.ndarray, list[int], dict]],
 ]
 
 
@@ -766,18 +767,6 @@ def blend_corners(q: np.ndarray, junctions: list[int], radius: float) -> np.ndar
     return out
 
 
-def split_at(q: np.ndarray, junctions: list[np.ndarray]) -> list[int]:
-    """Sample indices (one per junction configuration (7,)) where a path q (K, 7) passes each
-    junction, searched in order along the path (nearest sample after the previous junction)."""
-    out, lo = [], 1
-    for qj in junctions:
-        d = np.linalg.norm(q[lo:-1] - qj, axis=1)
-        k = lo + int(np.argmin(d)) if len(d) else lo
-        out.append(k)
-        lo = k + 1
-    return out
-
-
 def retime_strokes(
     steps: list[Step], records: list[SegmentRecord], retimer: Retimer, cfg: PlannerConfig, clock: _Clock
 ) -> tuple[list[Step], list[SegmentRecord], list[StrokeRecord]]:
@@ -787,9 +776,10 @@ def retime_strokes(
     rounded (`blend_corners`: the raw plan stops there, a retimed stroke does not); the junction
     indices go to the retimer too (the paper retimes each segment with the boundary-speed
     penalty at both of its ends, so a stroke's junctions get it as well); the retimed
-    stroke is split back into its segments where it passes their junctions, and each piece is
-    checked with its own segment's spec (limits, scene, sphere set, held object). A stroke whose
-    retimed version fails a check keeps its raw timing (recorded with the violation).
+    stroke is split back into its segments at the samples the retimer names for the junctions
+    (the ones it checked the pieces between), and each piece is checked with its own segment's
+    spec (limits, scene, sphere set, held object). A stroke whose retimed version fails a check
+    keeps its raw timing (recorded with the violation).
     """
     t0 = time.perf_counter()
     steps, records = list(steps), list(records)
@@ -807,11 +797,15 @@ def retime_strokes(
     timed = retimer(paths, times, junctions)
     clock.add("retime", t0)
     out: list[StrokeRecord] = []
-    for g, (t_new, q_new, rec) in zip(groups, timed, strict=True):
+    for g, (t_new, q_new, at, rec) in zip(groups, timed, strict=True):
         t0 = time.perf_counter()
         segs = _arm_steps(steps, g)
         labels = tuple(s.label for s in segs)
-        cuts = [0, *split_at(q_new, [s.q[-1] for s in segs[:-1]]), len(q_new) - 1]
+        if len(at) != len(segs) - 1:
+            raise PlanningError(
+                f"retimer returned {len(at)} junction samples for a stroke of {len(segs)} segments"
+            )
+        cuts = [0, *at, len(q_new) - 1]
         pieces, reason = [], ""
         for k, seg in enumerate(segs):
             a, b = cuts[k], cuts[k + 1]
