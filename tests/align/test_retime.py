@@ -554,7 +554,8 @@ def test_junction_speeds_are_interval_speeds_and_get_the_boundary_penalty() -> N
 def test_a_candidate_passes_only_if_each_piece_between_its_junctions_does() -> None:
     """Samples whose acceleration jumps from -4 to +8 rad/s^2 just before the cut at sample 50:
     the whole row's spline smooths the jump (0.59 of the limit), the spline of the piece after
-    the cut extrapolates it from its not-a-knot end (1.01). The check takes the worst piece."""
+    the cut extrapolates it from its not-a-knot end (1.01). The check reads the pieces (as the
+    planner checks them), a row without junctions whole."""
     dt, t = 0.01, np.arange(101) * 0.01
     a1, a2, tj = -4.0, 8.0, 0.485
     q = np.zeros((101, 7))
@@ -566,9 +567,9 @@ def test_a_candidate_passes_only_if_each_piece_between_its_junctions_does() -> N
     assert whole[1] < 0.6 and max(p[1] for p in pieces) > 1.0
     rows, n = torch.tensor(q)[None].repeat(2, 1, 1), torch.tensor([101, 101])
     v, a = executed_limit_ratios(rows, n, dt, LIMITS, 0.002, torch.tensor([[50], [-1]]))
-    assert float(a[0]) == pytest.approx(max(whole[1], *(p[1] for p in pieces)))
-    assert float(a[1]) == pytest.approx(whole[1])  # no junction: the whole row only
-    assert float(v[0]) == pytest.approx(max(whole[0], *(p[0] for p in pieces)))
+    assert float(a[0]) == pytest.approx(max(p[1] for p in pieces))
+    assert float(v[0]) == pytest.approx(max(p[0] for p in pieces))
+    assert float(a[1]) == pytest.approx(whole[1]) and float(v[1]) == pytest.approx(whole[0])
 
 
 def test_retimed_stroke_names_its_junction_samples_and_each_piece_is_within_the_limits() -> None:

@@ -66,9 +66,9 @@ uniform slow-down, which only lowers speeds and accelerations), it is sampled at
 and checked the way it will be executed and re-checked by the planner: a cubic spline through
 the control samples, velocities and accelerations by finite differences on a 2 ms grid
 (`executed_limit_ratios`; the finite differences of the 0.01 s samples themselves read the
-spline's acceleration peaks up to ~1.5x too low), over the whole stroke and over each piece
-between the control samples nearest its junctions (`junction_samples`; the planner splits the
-stroke there and fits each piece a spline of its own, which differs near the piece's ends). It
+spline's acceleration peaks up to ~1.5x too low), piece by piece between the control samples
+nearest the stroke's junctions (`junction_samples`; the planner splits the stroke there and
+fits each piece a spline of its own, which differs from the whole stroke's near its ends). It
 is rejected over `accept_ratio` (0.95) of a limit. Survivors are sampled at exactly 15 Hz and
 ranked by c_traj; the lowest is returned with its junction samples. If none survives, the
 candidate of lowest c_traj is slowed down uniformly (tau multiplied by max(velocity ratio,
@@ -762,22 +762,20 @@ def executed_limit_ratios(
     q: Tensor, n: Tensor, dt: float, limits: JointLimits, check_dt: float, cuts: Tensor | None = None
 ) -> tuple[Tensor, Tensor]:
     """Peak |v| / v_max and |a| / a_max (B,) of rows of control samples q (B, N, 7) (n (B,)
-    valid, spaced dt), over the whole row and over each piece between its cuts (B, J) (control
-    sample indices, -1: none; `junction_samples`).
+    valid, spaced dt), over the pieces between a row's cuts (B, J) (control sample indices,
+    -1: none; `junction_samples`), or over the whole row where it has none.
 
     The planner splits a retimed stroke at its junctions and checks (and the executor runs) each
-    piece with a spline of its own (`spline_limit_ratios`), whose not-a-knot ends read the
-    acceleration at a junction differently from the whole stroke's spline; a candidate therefore
-    passes only if every piece does.
+    piece with a spline of its own (`spline_limit_ratios`), whose not-a-knot ends can read the
+    acceleration at a junction well above the whole stroke's spline; so the pieces are what is
+    checked.
     """
     q_np, n_np = q.detach().cpu().double().numpy(), n.cpu().numpy()
     cuts_np = cuts.cpu().numpy() if cuts is not None else np.full((len(q_np), 0), -1)
     v_out, a_out = np.zeros(len(q_np)), np.zeros(len(q_np))
     for b, (rows, k, c) in enumerate(zip(q_np, n_np, cuts_np, strict=True)):
         bounds = [0, *sorted(int(x) for x in c if x >= 0), int(k) - 1]
-        runs = [rows[:k]] + (
-            [rows[lo : hi + 1] for lo, hi in itertools.pairwise(bounds)] if len(bounds) > 2 else []
-        )
+        runs = [rows[lo : hi + 1] for lo, hi in itertools.pairwise(bounds)]
         ratios = np.array([spline_limit_ratios(r, dt, limits, check_dt) for r in runs if len(r) >= 2])
         v_out[b], a_out[b] = ratios.max(axis=0) if len(ratios) else (0.0, 0.0)
     return torch.from_numpy(v_out).to(q.dtype), torch.from_numpy(a_out).to(q.dtype)
