@@ -785,8 +785,8 @@ def executed_limit_ratios(
 def check_candidates(
     theta: Tensor, tau: Tensor, path: ArcLengthPath, model: CostModel, config: RetimeConfig, v_grip: float
 ) -> CandidateCheck:
-    """Round each candidate's tau up to control steps, check its limits as executed, whole and
-    piece by piece between its junctions (`executed_limit_ratios`), score c_traj at 15 Hz."""
+    """Round each candidate's tau up to control steps, check its limits as executed, piece by
+    piece between its junction samples (`executed_limit_ratios`), score c_traj at 15 Hz."""
     tau_r = round_up_duration(tau, config.control_dt)
     _, q, n = control_samples(theta, tau_r, path, config.control_dt)
     cuts = junction_samples(theta, tau_r, path, config.control_dt)
@@ -841,9 +841,9 @@ class RetimeRecord:
     tau: chosen duration (s); c_traj_before: of the stroke's given timing, or of constant path
     speed at the nominal duration when none was given; c_traj_after: of the result at 15 Hz;
     v_start, v_end: boundary speeds (rad/s, over the first / last 15 Hz frame interval);
-    v_ratio, a_ratio: peak fractions of the (scaled) limits at control_dt; n_rejected:
-    candidates over a limit; fallback: whether the slow-down fallback was used; seconds: this
-    stroke's share (1 / number of strokes) of the batch's wall time.
+    v_ratio, a_ratio: peak fractions of the (scaled) limits as checked (`executed_limit_ratios`);
+    n_rejected: candidates over a limit; fallback: whether the slow-down fallback was used;
+    seconds: this stroke's share (1 / number of strokes) of the batch's wall time.
     """
 
     tau: float
