@@ -20,6 +20,7 @@ from datafarm.align.retime import (
     arc_length_path,
     c_traj_of_frames,
     check_candidates,
+    control_samples,
     executed_limit_ratios,
     executed_sample_count,
     frame_counts,
@@ -593,10 +594,11 @@ def test_retimed_stroke_names_its_junction_samples_and_each_piece_is_within_the_
         v_ratio, a_ratio = executed_ratios(out.t[lo : hi + 1] - out.t[lo], out.q[lo : hi + 1])
         assert max(v_ratio, a_ratio) <= cfg.accept_ratio + 1e-9
     path = arc_length_path([stroke], junctions=[at])
-    theta = torch.zeros(1, 64, dtype=torch.float64)
+    theta, tau = torch.zeros(1, 64, dtype=torch.float64), torch.tensor([2.0], dtype=torch.float64)
+    t, _, n = control_samples(theta, tau, path, 0.01)
     none = arc_length_path([stroke])
-    assert int(junction_samples(theta, torch.tensor([2.0]), none, 0.01).shape[1]) == 0
-    assert junction_samples(theta, torch.tensor([2.0]), path, 0.01).tolist()[0] == [
+    assert int(junction_samples(theta, tau, t, n, none).shape[1]) == 0
+    assert junction_samples(theta, tau, t, n, path).tolist()[0] == [
         round(200 * float(s)) for s in path.junctions[0]
     ]  # constant path speed: sample k at arc length k / 200
 

@@ -732,11 +732,10 @@ class CandidateCheck(NamedTuple):
         return ok & torch.isfinite(self.c_traj)
 
 
-def junction_samples(theta: Tensor, tau: Tensor, path: ArcLengthPath, dt: float) -> Tensor:
-    """Control sample (B, J) int64 nearest each junction's arc length (`path.junctions`) on rows
-    whose tau (B,) is a whole number of steps of dt; -1 where a row has no junction. A cut is
-    kept off the ends (1 .. n - 2), so each piece between cuts has at least two samples."""
-    t, _, n = control_samples(theta, tau, path, dt)
+def junction_samples(theta: Tensor, tau: Tensor, t: Tensor, n: Tensor, path: ArcLengthPath) -> Tensor:
+    """Control sample (B, J) int64 nearest each junction's arc length (`path.junctions`), of the
+    control samples t (B, N), n (B,) valid (`control_samples`); -1 where a row has no junction.
+    A cut is kept off the ends (1 .. n - 2), so each piece between cuts has at least two samples."""
     s = time_scaling(theta, tau, t)  # (B, N), padding repeats s = 1
     gap = (s[:, :, None] - path.junctions[:, None, :]).abs()  # (B, N, J)
     k = torch.nan_to_num(gap, nan=0.0).argmin(dim=1)  # (B, J)
@@ -788,8 +787,8 @@ def check_candidates(
     """Round each candidate's tau up to control steps, check its limits as executed, piece by
     piece between its junction samples (`executed_limit_ratios`), score c_traj at 15 Hz."""
     tau_r = round_up_duration(tau, config.control_dt)
-    _, q, n = control_samples(theta, tau_r, path, config.control_dt)
-    cuts = junction_samples(theta, tau_r, path, config.control_dt)
+    t, q, n = control_samples(theta, tau_r, path, config.control_dt)
+    cuts = junction_samples(theta, tau_r, t, n, path)
     v_ratio, a_ratio = executed_limit_ratios(
         q, n, config.control_dt, _scaled_limits(config), config.check_dt, cuts
     )
