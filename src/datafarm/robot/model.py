@@ -26,6 +26,7 @@ ARM_ACTUATORS: tuple[str, ...] = tuple(f"actuator{i}" for i in range(1, 8))
 GRIPPER_ACTUATOR = "fingers_actuator"
 BASE_BODY = "link0"
 GRIPPER_BODY = "base"  # the 2F-85 base body; the TCP site hangs off it
+FLANGE_BODY = "attachment"  # the Panda flange (panda_link8), 0.107 m along link7's z axis
 TCP_SITE = "tcp"
 TABLE_GEOM = "table"
 

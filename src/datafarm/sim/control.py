@@ -1,27 +1,34 @@
-"""Joint-impedance control of the simulated Panda and position control of the 2F-85.
+"""Joint-impedance control of the simulated Panda, as DROID runs it, and position control of the 2F-85.
 
-The arm law is DROID's (Polymetis joint impedance) with an inertial feed-forward: per joint
+DROID drives the Franka through Polymetis. Its `RobotEnv` sends a joint-position target at
+15 Hz (`datafarm.sim.droid`), and the robot tracks it with the controller that
+`droid/franka/robot.py` starts, `RobotInterface.start_cartesian_impedance()`. That is Polymetis'
+`HybridJointImpedanceControl` (`polymetis/python/torchcontrol/policies/impedance.py`,
+`torchcontrol/modules/feedback.py: HybridJointSpacePD`), a joint-space PD law whose gains add
+the Cartesian stiffness seen through the flange Jacobian J(q) (6, 7):
 
-    tau = Kp (q_d - q) + Kd (qd_d - qd) + c(q, qd) + g(q) [+ M(q) qdd_d],
+    Kp(q) = Kq + J^T Kx J,    Kd(q) = Kqd + J^T Kxd J,
+    tau   = Kp(q) (q_d - q) + Kd(q) (qd_d - qd) + c(q, qd) + g(q),
 
-where the Coriolis and gravity terms come from MuJoCo's `qfrc_bias`, clipped to the Franka
-torque limits (87 Nm joints 1-4, 12 Nm joints 5-7) and written to the torque motors
-`actuator1..7`. It is evaluated at every physics step (the model timestep, 2 ms). The model's
-viscous joint damping (1 Nm s/rad, standing in for joint friction, which the real Franka
-compensates internally) is fed forward at the target velocity, d * qd_d; without it joint 7
-(Kp 50) lags 0.03 rad behind a 2 rad/s motion.
+with qd_d = 0 (Polymetis' `joint_vel_desired` is a fixed zero tensor; `update_desired_joint_positions`
+only moves `joint_pos_desired`). Polymetis adds the Coriolis term (its `InverseDynamics` with
+`ignore_gravity=True`) and the Franka adds gravity itself; here both come from MuJoCo's
+`qfrc_bias`. J is the Jacobian of `panda_link8`, the flange (Polymetis' `ee_link_name`), in
+world-aligned axes (pinocchio's LOCAL_WORLD_ALIGNED); with Kx isotropic in its translational and
+rotational blocks the product J^T Kx J does not depend on the axes, only on the reference point.
 
-The bracketed term is the inertial feed-forward M(q) qdd_d of the reference acceleration (MuJoCo's
-joint-space inertia, `mj_mulM`), so the law is the computed-torque form of joint impedance
-around the reference. Polymetis leaves that term out, and then a fast stop lags: the arm keeps
-going by about M qdd / Kp. Measured on sort seed 16 (datafarm mode), a retimed approach that
-stops in 0.54 s left the TCP 8.9 mm under its grasp pose without it. The palm pressed the
-plush with 105 N. With the feed-forward the error is 0.1 mm and the plan runs to its end.
-`inertia_feedforward=False` gives Polymetis's law.
+The default gains (`ImpedanceGains`) are Polymetis' for the Franka,
+`polymetis/conf/robot_client/franka_hardware.yaml` (`metadata_cfg`), read at fairo commit
+df7fdce: default_Kq [40, 30, 50, 25, 35, 25, 10] Nm/rad, default_Kqd [4, 6, 5, 5, 3, 2, 1]
+Nm s/rad, default_Kx [750, 750, 750, 15, 15, 15] (N/m, Nm/rad), default_Kxd [37, 37, 37, 2, 2, 2].
+Torques are clipped to the Franka datasheet's limits, 87 Nm on joints 1-4 and 12 Nm on joints
+5-7 (also Polymetis' `robot_model/franka_panda.yaml: torque_limits`). The law runs at every
+physics step (2 ms; Polymetis runs at 1 kHz). `ImpedanceGains(kx=(0,)*6, kxd=(0,)*6)` is
+Polymetis' plain `JointImpedanceControl` (`start_joint_impedance(adaptive=False)`).
 
-The default gains are those of franka_ros's joint impedance example (stiffer than
-Polymetis's defaults): with exact gravity compensation in simulation they track planned
-trajectories to a few milliradians, which is what an executor of planned motion wants.
+The model's viscous joint damping (1 Nm s/rad, standing in for joint friction, which the real
+Franka compensates internally) is compensated at the measured velocity, d * qd, so the
+controller's damping is Kd alone.
 
 Gripper position follows DROID: 0 = open, 1 = closed. The 2F-85 actuator takes 0..255.
 """
@@ -35,7 +42,7 @@ import mujoco
 import numpy as np
 
 from datafarm.errors import InputError
-from datafarm.robot.model import ARM_ACTUATORS, GRIPPER_ACTUATOR
+from datafarm.robot.model import ARM_ACTUATORS, FLANGE_BODY, GRIPPER_ACTUATOR
 from datafarm.sim.station import Station
 
 ArrayOrFloat = TypeVar("ArrayOrFloat", float, np.ndarray)
@@ -47,16 +54,28 @@ DRIVER_CLOSED = 0.8  # rad: the driver joint's upper limit = fully closed
 
 @dataclass(frozen=True)
 class ImpedanceGains:
-    """Joint stiffness `kp` (Nm/rad) and damping `kd` (Nm s/rad), each (7,)."""
+    """Polymetis' hybrid joint-impedance gains (module docstring): joint stiffness `kq` (7,)
+    Nm/rad and damping `kqd` (7,) Nm s/rad; Cartesian stiffness `kx` (6,) [N/m x3, Nm/rad x3] and
+    damping `kxd` (6,) at the flange."""
 
-    kp: tuple[float, ...] = (600.0, 600.0, 600.0, 600.0, 250.0, 150.0, 50.0)
-    kd: tuple[float, ...] = (50.0, 50.0, 50.0, 50.0, 30.0, 25.0, 15.0)
+    kq: tuple[float, ...] = (40.0, 30.0, 50.0, 25.0, 35.0, 25.0, 10.0)
+    kqd: tuple[float, ...] = (4.0, 6.0, 5.0, 5.0, 3.0, 2.0, 1.0)
+    kx: tuple[float, ...] = (750.0, 750.0, 750.0, 15.0, 15.0, 15.0)
+    kxd: tuple[float, ...] = (37.0, 37.0, 37.0, 2.0, 2.0, 2.0)
 
     def __post_init__(self) -> None:
-        for name in ("kp", "kd"):
+        for name, size in (("kq", 7), ("kqd", 7), ("kx", 6), ("kxd", 6)):
             value = getattr(self, name)
-            if len(value) != 7 or not all(np.isfinite(v) and v >= 0.0 for v in value):
-                raise InputError(f"ImpedanceGains.{name} must be 7 finite values >= 0, got {value}")
+            if len(value) != size or not all(np.isfinite(v) and v >= 0.0 for v in value):
+                raise InputError(f"ImpedanceGains.{name} must be {size} finite values >= 0, got {value}")
+
+
+def joint_gains(J: np.ndarray, gains: ImpedanceGains) -> tuple[np.ndarray, np.ndarray]:
+    """Joint stiffness and damping (7, 7) each of the hybrid law at flange Jacobian J (6, 7):
+    Kq + J^T Kx J and Kqd + J^T Kxd J."""
+    Kp = np.diag(gains.kq) + J.T @ (np.asarray(gains.kx)[:, None] * J)
+    Kd = np.diag(gains.kqd) + J.T @ (np.asarray(gains.kxd)[:, None] * J)
+    return Kp, Kd
 
 
 def impedance_torque(
@@ -65,13 +84,15 @@ def impedance_torque(
     q_d: np.ndarray,
     qd_d: np.ndarray,
     bias: np.ndarray,
-    gains: ImpedanceGains,
+    Kp: np.ndarray,
+    Kd: np.ndarray,
 ) -> np.ndarray:
-    """Joint-impedance torques (..., 7).
+    """Joint-impedance torques (7,), clipped to the Franka's torque limits.
 
-    q, qd: measured; q_d, qd_d: targets; bias: Coriolis + gravity (+ feed-forward); all (..., 7).
+    q, qd: measured; q_d, qd_d: targets; bias: Coriolis + gravity (+ friction compensation);
+    all (7,). Kp, Kd: (7, 7) (`joint_gains`).
     """
-    tau = np.asarray(gains.kp) * (q_d - q) + np.asarray(gains.kd) * (qd_d - qd) + bias
+    tau = Kp @ (q_d - q) + Kd @ (qd_d - qd) + bias
     return np.clip(tau, -TORQUE_LIMITS, TORQUE_LIMITS)
 
 
@@ -89,52 +110,50 @@ def gripper_position(station: Station) -> float:
 
 
 class Controller:
-    """Steps one station's physics under joint impedance toward a target and a gripper command."""
+    """Steps one station's physics under hybrid joint impedance toward a target and a gripper command."""
 
-    def __init__(
-        self, station: Station, gains: ImpedanceGains | None = None, inertia_feedforward: bool = True
-    ) -> None:
+    def __init__(self, station: Station, gains: ImpedanceGains | None = None) -> None:
         self.station = station
         self.gains = gains or ImpedanceGains()
-        self.inertia_feedforward = inertia_feedforward
         model = station.model
         self._arm_act = np.array([model.actuator(name).id for name in ARM_ACTUATORS])
         self._grip_act = model.actuator(GRIPPER_ACTUATOR).id
+        self._flange = model.body(FLANGE_BODY).id
         self._damping = model.dof_damping[station.arm_dof].copy()  # (7,)
-        self._acc = np.zeros(model.nv)  # (nv,) scratch: the reference acceleration, arm dofs only
-        self._force = np.zeros(model.nv)  # (nv,) scratch: M(q) times it
+        self._jacp = np.zeros((3, model.nv))  # scratch: flange Jacobian, translation
+        self._jacr = np.zeros((3, model.nv))  # and rotation
+        self._mass = np.zeros((model.nv, model.nv))  # scratch: the joint-space inertia
         self.gripper_command = 0.0
 
-    def inertial_torque(self, qdd_d: np.ndarray) -> np.ndarray:
-        """M(q) qdd_d on the arm joints (7,): the torque that gives the arm the reference
-        acceleration qdd_d (7,) with the rest of the model at rest. M is MuJoCo's joint-space
-        inertia of the last physics step (the arm's block carries the gripper's inertia)."""
+    def flange_jacobian(self) -> np.ndarray:
+        """The flange Jacobian (6, 7) [translation; rotation] of the last physics step."""
         st = self.station
-        self._acc[st.arm_dof] = qdd_d
-        mujoco.mj_mulM(st.model, st.data, self._force, self._acc)
-        return self._force[st.arm_dof].copy()
+        mujoco.mj_jacBody(st.model, st.data, self._jacp, self._jacr, self._flange)
+        return np.concatenate([self._jacp[:, st.arm_dof], self._jacr[:, st.arm_dof]], axis=0)
 
-    def step(
-        self,
-        q_d: np.ndarray,
-        qd_d: np.ndarray | None = None,
-        n: int = 1,
-        qdd_d: np.ndarray | None = None,
-    ) -> None:
-        """`n` physics steps toward joint target q_d (7,) with velocity target qd_d (7,) and
-        acceleration qdd_d (7,) (both default 0)."""
+    def joint_gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """The law's stiffness and damping (7, 7) at the current configuration."""
+        return joint_gains(self.flange_jacobian(), self.gains)
+
+    def arm_inertia(self) -> np.ndarray:
+        """MuJoCo's joint-space inertia of the arm (7, 7) at the last physics step (the arm's
+        block carries the gripper's inertia and the joints' armature)."""
+        st = self.station
+        mujoco.mj_fullM(st.model, st.data, self._mass)
+        return self._mass[np.ix_(st.arm_dof, st.arm_dof)].copy()
+
+    def step(self, q_d: np.ndarray, qd_d: np.ndarray | None = None, n: int = 1) -> None:
+        """`n` physics steps toward joint target q_d (7,) with velocity target qd_d (7,) (default 0,
+        as DROID's controller)."""
         st, m, d = self.station, self.station.model, self.station.data
         q_d = _check_q(q_d, "q_d")
         qd_d = np.zeros(7) if qd_d is None else _check_q(qd_d, "qd_d")
-        qdd = None if qdd_d is None else _check_q(qdd_d, "qdd_d")
-        if not self.inertia_feedforward:
-            qdd = None
         d.ctrl[self._grip_act] = gripper_ctrl(self.gripper_command)
         for _ in range(n):
-            bias = d.qfrc_bias[st.arm_dof] + self._damping * qd_d
-            if qdd is not None:
-                bias = bias + self.inertial_torque(qdd)
-            d.ctrl[self._arm_act] = impedance_torque(st.arm_q(), st.arm_qd(), q_d, qd_d, bias, self.gains)
+            qd = st.arm_qd()
+            Kp, Kd = self.joint_gains()
+            bias = d.qfrc_bias[st.arm_dof] + self._damping * qd
+            d.ctrl[self._arm_act] = impedance_torque(st.arm_q(), qd, q_d, qd_d, bias, Kp, Kd)
             mujoco.mj_step(m, d)
 
     def hold(self, q_d: np.ndarray, seconds: float) -> None:
@@ -142,18 +161,17 @@ class Controller:
         self.step(q_d, None, n=self.steps_for(seconds))
 
     def move_to(self, q_target: np.ndarray, duration: float, settle: float = 0.2) -> None:
-        """Track a minimum-jerk joint path from the current target to q_target (7,) over `duration` s.
-
-        The path starts at the measured configuration; afterwards hold for `settle` s.
-        """
+        """Track a minimum-jerk joint path from the measured configuration to q_target (7,) over
+        `duration` s at the physics rate (velocity fed forward), then hold for `settle` s. For
+        scripted scenes and tests; demonstrations go through `datafarm.sim.droid`."""
         q0 = self.station.arm_q()
         q1 = _check_q(q_target, "q_target")
         dt = self.station.model.opt.timestep
         n = max(1, self.steps_for(duration))
         T = n * dt
         for i in range(1, n + 1):
-            s, ds, dds = min_jerk(i / n)
-            self.step(q0 + s * (q1 - q0), ds / T * (q1 - q0), qdd_d=dds / T**2 * (q1 - q0))
+            s, ds, _ = min_jerk(i / n)
+            self.step(q0 + s * (q1 - q0), ds / T * (q1 - q0))
         self.hold(q1, settle)
 
     def set_gripper(self, position: float, seconds: float = 0.0, q_d: np.ndarray | None = None) -> None:
