@@ -7,10 +7,14 @@ at 500 Hz, joint-impedance control, failure checks, the 15 Hz state and the rubr
 the three 180 x 320 cameras, and without images again (the faster of the two baselines counts:
 the machine is shared). Figures are wall seconds per simulated second, split into physics
 (everything but capturing frames), capture without rendering, and rendering, plus the ratio of
-the rendered run's wall time to the baseline's and the render time per camera frame. The
-feed-forward's cost is the physics time of the `--quick` plan with the inertial feed-forward
-against Polymetis's law without it, each the faster of two runs. (The whole plan fails without
-the feed-forward: the palm presses the toy with 124 N at the close.)
+the rendered run's wall time to the baseline's and the render time per camera frame.
+
+Every frame's command is chosen by lead compensation (`datafarm.sim.tracking`: the arm's
+inertia, the law's gains, a 14 x 14 matrix exponential and a least-squares solve); its cost per
+frame is timed over 300 calls on the station and printed against the physics time per frame of
+the baseline run. The controller's step response (the share of a 0.05 rad command that each
+joint covers in one 15 Hz period from rest at HOME, Polymetis' gains) and the pick's frame
+tracking error are printed beside them (figures, not timings).
 
     .venv/bin/python bench/bench_execute.py
     .venv/bin/python bench/bench_execute.py --quick
@@ -19,13 +23,14 @@ the feed-forward: the palm presses the toy with 124 N at the close.)
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 import torch
 
 from datafarm.robot import HOME, ik
+from datafarm.sim.droid import DroidRobot
 from datafarm.sim.execute import (
-    ExecutionConfig,
     ExecutionResult,
     GripperStep,
     TimedPlan,
@@ -35,6 +40,7 @@ from datafarm.sim.execute import (
 from datafarm.sim.objects import PlushToy, get_kind
 from datafarm.sim.recorder import RecorderConfig
 from datafarm.sim.station import PAD_LENGTH, Station, pad_tip_depth
+from datafarm.sim.tracking import lead_target, period_response
 from datafarm.tasks.scenes import sample_scene
 
 TOY = "pink_plush"
@@ -60,10 +66,15 @@ def pick_plan(station: Station, quick: bool) -> TimedPlan:
         0.0,
         max(0.003, kind.grasp_z - PAD_LENGTH / 2) + pad_tip_depth(kind.grasp_width),
     ]
-    T_up = T.copy()
-    T_up[2, 3] += 0.12
-    q_up = _nearest_ik(T_up, HOME)
-    q_grasp = _nearest_ik(T, q_up)
+    # The grasp or its twin about the approach axis, whichever keeps the arm nearer HOME (DROID's
+    # interface moves joint 7 at about 1.7 rad/s at most).
+    options = []
+    for T_grasp in (T, T @ np.diag([-1.0, -1.0, 1.0, 1.0])):
+        T_up = T_grasp.copy()
+        T_up[2, 3] += 0.12
+        q_up = _nearest_ik(T_up, HOME)
+        options.append((float(np.abs(q_up - HOME).max()), q_up, _nearest_ik(T_grasp, q_up), T_up))
+    _, q_up, q_grasp, T_up = min(options, key=lambda o: o[0])
     steps = [min_jerk_segment(HOME, q_up, 2.0, "approach"), min_jerk_segment(q_up, q_grasp, 1.0, "approach")]
     if not quick:
         T_plate = T_up.copy()
@@ -99,12 +110,7 @@ def run(quick: bool = False) -> dict[str, float]:
     full = execute(station, plan, recorder=RecorderConfig(images=True))
     base = min(base, execute(station, plan, recorder=no_images), key=lambda r: r.wall_seconds)
     assert base.ok and full.ok, (base.failure, full.failure)
-    short = pick_plan(station, quick=True)
-    runs = {"ff": ExecutionConfig(), "plain": ExecutionConfig(inertia_feedforward=False)}
-    physics = {
-        k: min(execute(station, short, config=c, recorder=no_images).physics_seconds for _ in range(2))
-        for k, c in runs.items()
-    }
+    lead_s = _lead_seconds(station)
     frames = full.recording.num_frames
     out = {f"no_images_{k}": v for k, v in _split(base).items()}
     out |= {f"images_{k}": v for k, v in _split(full).items()}
@@ -113,12 +119,43 @@ def run(quick: bool = False) -> dict[str, float]:
         "frames": float(frames),
         "render_ms_per_camera_frame": 1e3 * full.render_seconds / (3 * frames),
         "images_vs_no_images_wall_ratio": full.wall_seconds / base.wall_seconds,
-        "feedforward_vs_polymetis_physics_ratio": physics["ff"] / physics["plain"],
+        "lead_ms_per_frame": 1e3 * lead_s,
+        "lead_vs_physics_per_frame_ratio": lead_s / (base.physics_seconds / base.recording.num_frames),
+        "frame_tracking_max_rad": float(base.tracking.frame_max.max()),
+        "frame_tracking_median_rad": float(np.median(base.tracking.frame_median)),
         "realtime_factor_no_images": base.sim_seconds / base.wall_seconds,
         "realtime_factor_images": full.sim_seconds / full.wall_seconds,
     }
+    out |= {f"step_share_joint{j + 1}": v for j, v in enumerate(step_shares())}
     for key, value in out.items():
         print(f"{key:>40}: {value:,.4f}")
+    return out
+
+
+def _lead_seconds(station: Station, calls: int = 300) -> float:
+    """Mean wall seconds of one frame's command choice (gains, inertia, response, solve)."""
+    robot = DroidRobot(station)
+    ctl = robot.controller
+    q, qd = station.arm_q(), station.arm_qd()
+    t0 = time.perf_counter()
+    for _ in range(calls):
+        Kp, Kd = ctl.joint_gains()
+        response = period_response(ctl.arm_inertia(), Kp, Kd, 1 / 15)
+        lead_target(q, qd, q + 0.01, qd, response, 1 / 15, 0.1)
+    return (time.perf_counter() - t0) / calls
+
+
+def step_shares(period_steps: int = 34) -> list[float]:
+    """Share of a 0.05 rad joint command covered in one 15 Hz period from rest at HOME, per joint."""
+    out = []
+    for j in range(7):
+        station = Station()
+        robot = DroidRobot(station)
+        action = np.zeros(8)
+        action[j] = 0.25
+        robot.command(action)
+        robot.step(period_steps)
+        out.append(float((station.arm_q()[j] - HOME[j]) / 0.05))
     return out
 
 

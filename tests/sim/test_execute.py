@@ -23,7 +23,7 @@ from datafarm.sim.execute import (
     min_jerk_segment,
 )
 from datafarm.sim.objects import PlushToy, get_kind
-from datafarm.sim.recorder import RecorderConfig, joint_velocity_actions
+from datafarm.sim.recorder import RecorderConfig
 from datafarm.sim.station import PAD_LENGTH, ObjectPlacement, Station, pad_tip_depth
 from datafarm.tasks.rubric import score
 from datafarm.tasks.scenes import sample_scene
@@ -67,10 +67,16 @@ def pick_configs(plate_station: Station) -> tuple[np.ndarray, np.ndarray]:
     torch.set_num_threads(1)
     plate_station.reset()
     T_grasp = _top_down_grasp(plate_station, PICK)
-    T_above = T_grasp.copy()
-    T_above[2, 3] += LIFT
-    q_above = _nearest_ik(T_above, HOME)
-    return q_above, _nearest_ik(T_grasp, q_above)
+    # The grasp or its twin about the approach axis, whichever keeps joint 7 nearer HOME: DROID's
+    # interface moves joint 7 at about 1.7 rad/s at most (0.2 rad of command, Polymetis' gains).
+    T_twin = T_grasp @ np.diag([-1.0, -1.0, 1.0, 1.0])
+    candidates = []
+    for T in (T_grasp, T_twin):
+        T_above = T.copy()
+        T_above[2, 3] += LIFT
+        q_above = _nearest_ik(T_above, HOME)
+        candidates.append((q_above, _nearest_ik(T, q_above)))
+    return min(candidates, key=lambda c: float(np.abs(c[0] - HOME).max()))
 
 
 def test_short_plan_tracks_and_records_at_15hz() -> None:
@@ -87,11 +93,16 @@ def test_short_plan_tracks_and_records_at_15hz() -> None:
     result = execute(station, plan, "wave", "test:ep0", cfg, NO_IMAGES)
     assert result.ok, result.failure
     assert result.tracking_error.shape == (4,) and np.all(result.tracking_error < 0.01)
-    assert result.sim_seconds == pytest.approx(plan.duration + cfg.final_hold, abs=0.003)
+    assert np.all(result.tracking.frame_median < 1e-3) and np.all(result.tracking.frame_max < 5e-3)
+    assert result.saturated_frames == 0
+    # The close waits for the next frame (23, t = 1.533 s; the approach ends at 1.5 s); the open
+    # goes out at frame 32 (2.133 s); 4.634 s in all with the hold, so 70 frames, the last
+    # frame's command applied for its whole period (to physics step 2333, 4.666 s).
+    assert result.sim_seconds == pytest.approx(4.666, abs=1e-9)
     rec = result.recording
     ep = rec.episode
-    T = math.floor(result.sim_seconds * 15 + 1e-9) + 1
-    assert rec.num_frames == T == 70 and rec.images is None
+    T = 70
+    assert rec.num_frames == T and rec.images is None
     assert ep.joint_position.shape == (T, 7) and ep.gripper_position.shape == (T,)
     assert ep.cartesian_position is not None and ep.cartesian_position.shape == (T, 6)
     assert ep.actions is not None and ep.actions.shape == (T, 8)
@@ -99,30 +110,39 @@ def test_short_plan_tracks_and_records_at_15hz() -> None:
     np.testing.assert_allclose(ep.timestamp, np.arange(T) / 15.0)
     assert np.max(np.abs(rec.sim_time - ep.timestamp)) <= station.model.opt.timestep / 2 + 1e-9
     # The arm went to Q_NEAR and came back.
-    np.testing.assert_allclose(ep.joint_position[0], HOME, atol=2e-3)
+    np.testing.assert_allclose(ep.joint_position[0], HOME, atol=1e-6)
     np.testing.assert_allclose(ep.joint_position[-1], HOME, atol=2e-3)
     assert np.max(np.abs(ep.joint_position - HOME).max(axis=1)) == pytest.approx(0.4, abs=0.01)
-    # Gripper: commanded 0 -> 1 -> 0; the measured position follows.
-    t_close, t_open = 1.5, 2.1
-    cmd = ep.actions[:, 7]
-    np.testing.assert_array_equal(cmd, ((ep.timestamp > t_close) & (ep.timestamp <= t_open + 1e-6)) * 1.0)
-    assert ep.gripper_position[int(t_open * 15)] > 0.9  # the last frame before the open command
+    # Gripper: commanded 0 -> 1 -> 0 at frames 23 and 32; the measured position follows.
+    k = np.arange(T)
+    np.testing.assert_array_equal(ep.actions[:, 7], ((k >= 23) & (k < 32)) * 1.0)
+    np.testing.assert_array_equal(rec.gripper_command, ep.actions[:, 7])
+    assert ep.gripper_position[31] > 0.9  # the last frame before the open command
     assert ep.gripper_position[0] < 0.02 and ep.gripper_position[-1] < 0.05
+    # Executed motion within the limits, and the record says so.
+    assert np.all(result.limits.velocity_ratio < 0.5) and np.all(result.limits.acceleration_ratio < 0.5)
+    record = result.record()
+    assert set(record) == {"q_start", "tracking_error", "executed_limits", "saturated_frames"}
+    assert len(record["tracking_error"]["frame_median"]) == 7
 
 
-def test_actions_follow_droid_conventions() -> None:
+def test_actions_are_the_commands_sent() -> None:
+    """The recorded action of a frame is the command that moved the arm: target = measured q +
+    0.2 v, exactly (float32 values), and it leads the motion it produced (the controller only
+    goes part of the way in a period), so it is not the achieved delta of the old labels."""
     station = Station()
     plan = TimedPlan(
         (min_jerk_segment(HOME, Q_NEAR, 1.0, "fast"), min_jerk_segment(Q_NEAR, HOME, 1.0, "back"))
     )
     rec = execute(station, plan, config=ExecutionConfig(final_hold=0.0), recorder=NO_IMAGES).recording
     q, actions = rec.episode.joint_position, rec.episode.actions
-    assert actions is not None
-    expected = np.clip((q[1:] - q[:-1]) / 0.2, -1.0, 1.0)
-    np.testing.assert_allclose(actions[:-1, :7], expected, atol=1e-12)
-    np.testing.assert_allclose(actions[-1, :7], expected[-1])
-    np.testing.assert_allclose(rec.action_joint_position[:-1], q[1:])
-    assert np.all(np.abs(actions[:, :7]) <= 1.0)
+    assert actions is not None and np.all(np.abs(actions[:, :7]) <= 1.0)
+    np.testing.assert_array_equal(actions, actions.astype(np.float32))  # what a dataset stores
+    np.testing.assert_allclose(rec.action_joint_position, q + 0.2 * actions[:, :7], atol=1e-15)
+    achieved = np.diff(q, axis=0)  # (T - 1, 7)
+    commanded = 0.2 * actions[:-1, :7]
+    assert np.abs(commanded - achieved).max() > 0.01  # rad: the command leads by a lot
+    assert np.abs(q[1:] - q[-1]).max() > 0.3  # and the arm did move
     # Cartesian pose = forward kinematics of the measured joints (TCP xyz, extrinsic xyz Euler).
     cart = rec.episode.cartesian_position
     assert cart is not None
@@ -135,13 +155,15 @@ def test_actions_follow_droid_conventions() -> None:
     np.testing.assert_allclose(Rz @ Ry @ Rx, T_fk[10, :3, :3], atol=1e-6)
 
 
-def test_joint_velocity_actions_clip() -> None:
-    q = np.zeros((4, 7))
-    q[1, 0], q[2, 0], q[3, 0] = 0.1, 0.6, 0.5  # steps of 0.1, 0.5, -0.1 rad
-    a = joint_velocity_actions(q)
-    np.testing.assert_allclose(a[:, 0], [0.5, 1.0, -0.5, -0.5])
-    assert np.all(a[:, 1:] == 0.0)
-    assert joint_velocity_actions(np.ones((1, 7))).shape == (1, 7)
+def test_a_motion_faster_than_the_arm_is_a_limits_failure() -> None:
+    """0.4 rad in 0.15 s (peak 5 rad/s, 100 rad/s^2 as planned): the executed motion breaks the
+    acceleration limit, which the executor checks on what ran (the tracking check, which would
+    stop it first, is loosened)."""
+    plan = TimedPlan((min_jerk_segment(HOME, Q_NEAR, 0.15, "dash"), min_jerk_segment(Q_NEAR, HOME, 1.0)))
+    result = execute(Station(), plan, config=ExecutionConfig(tracking_error_max=1.0), recorder=NO_IMAGES)
+    assert result.failure is not None and result.failure.kind == "limits", result.failure
+    assert "limit" in result.failure.message and result.failure.step == 0
+    assert result.limits.acceleration_ratio.max() > 1.0
 
 
 def test_recording_with_images_writes_a_lerobot_episode(tmp_path: Path) -> None:

@@ -114,7 +114,8 @@ def trace_of(station: Station, frames: list[dict[str, Where]], settle: float = S
                 _put(station, name, where, 0.001 if settle > 0.0 else -0.0005)
             if settle > 0.0:
                 ctl.hold(HOME, settle)
-            rec.capture(k / 15.0, 0.0)
+            rec.capture(k / 15.0)
+            rec.record_action(np.zeros(8))  # holding still, gripper open
         return rec.finish().trace
 
 

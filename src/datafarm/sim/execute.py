@@ -1,4 +1,4 @@
-"""Executing a timed plan in MuJoCo under joint impedance, recording it at 15 Hz, and detecting failures.
+"""Executing a timed plan in MuJoCo through DROID's action interface, recording at 15 Hz, checking it.
 
 A `TimedPlan` is what a planner hands the executor: a sequence of steps, each either
 
@@ -16,15 +16,27 @@ it is estimated by finite differences (`np.gradient`), so a planner should sampl
 trajectories densely (the control rate, or at least a few tens of Hz) and start and end every
 segment at rest. `min_jerk_segment` builds such a segment between two configurations.
 
-`execute` resets the station to the plan's start, holds still for `preroll` seconds (objects
-settle, not recorded), then tracks the reference at the physics rate (2 ms) with the station's
-joint-impedance `Controller` (the reference acceleration fed forward through the arm's
-inertia unless `ExecutionConfig.inertia_feedforward` is off), records a frame every 1/15 s
-(the physics step nearest k / 15 s; with a 2 ms step a frame is at most 1 ms off its nominal
-time) and holds `final_hold` seconds at the end (recorded, so that placed objects come to rest
-before the rubric reads the last frame). Every `check_every` physics steps it checks for
-execution failures and stops at the first one:
+`execute` lays the plan out at the physics rate (`plan_reference`: the reference position,
+velocity and gripper command at every 2 ms step; a gripper command waits for the next frame, the
+arm holding still until then, so that it is sent whole at a control period), resets the station
+to the plan's start and holds still for `preroll` seconds (objects settle, not recorded). Then it
+drives the robot exactly as a policy would (`datafarm.sim.droid.run_frames`): at every 1/15 s
+frame it records the observation, chooses the joint-velocity action whose target the
+impedance controller carries to the plan's next frame (`datafarm.sim.tracking.lead_target`),
+rounds it to float32 (the dataset's precision, so the label is bit for bit what was sent),
+records it and applies it for one control period. It runs on for `final_hold` seconds after
+the plan (recorded, so that placed objects come to rest before the rubric reads the last frame).
+The recorded action of a frame is the command sent at that frame, the last frame's included.
 
+While it runs it checks for execution failures and stops at the first one:
+
+* `limits`: a measured joint position outside the joint range (physics rate), a measured joint
+  velocity over the Franka's limit (physics rate), or a joint acceleration over its limit,
+  measured as the change of the measured velocity over a control period. Within a period the
+  held target and the contacts of a grasp give the arm torque transients that the torque
+  limits bound (their peak acceleration is recorded, `ExecutedLimits.peak_acceleration_ratio`);
+  the datasheet's acceleration limits are for the motion itself, which is what the recorded data
+  shows a policy;
 * `tracking`: some joint is more than `tracking_error_max` from the reference;
 * `collision`: a contact of the robot with the table or the floor pushes harder than
   `table_force_max`, or one of an arm link or the gripper base with a task object harder than
@@ -34,6 +46,9 @@ execution failures and stops at the first one:
 * `dropped`: the object a segment expects in the gripper has not been between both pads for
   `drop_checks` consecutive checks;
 * `not_grasped`: after a `GripperStep` with `holding`, that object is not between both pads.
+
+The tracking, collision and drop checks run every `check_every` physics steps. The tracking
+error of the recorded frames (max and median per joint) is part of the result (`TrackingStats`).
 """
 
 from __future__ import annotations
@@ -41,6 +56,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -48,7 +64,8 @@ from scipy.interpolate import CubicHermiteSpline
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.robot.limits import LIMITS
-from datafarm.sim.control import Controller, ImpedanceGains, min_jerk
+from datafarm.sim.control import ImpedanceGains, min_jerk
+from datafarm.sim.droid import F_HZ, DroidRobot, frame_step, joint_delta_to_velocity, run_frames
 from datafarm.sim.recorder import (
     ARM,
     FLOOR,
@@ -63,6 +80,7 @@ from datafarm.sim.recorder import (
     frame_relations,
 )
 from datafarm.sim.station import Station
+from datafarm.sim.tracking import check_velocity_weight, lead_target, period_response
 
 JOIN_TOL = 1e-3  # rad: consecutive arm segments must meet within this
 LIMIT_TOL = 1e-3  # rad: reference positions may sit this far outside the joint limits
@@ -195,8 +213,9 @@ def min_jerk_segment(
 
 @dataclass(frozen=True)
 class ExecutionConfig:
-    """Executor settings (seconds, radians, newtons). inertia_feedforward: add M(q) qdd of the
-    reference to the arm law (`datafarm.sim.control`); False gives Polymetis's law."""
+    """Executor settings (seconds, radians, newtons). gains: the robot's impedance controller
+    (Polymetis' defaults). velocity_weight: how much the command choice weighs the plan's
+    velocity at the next frame against its position (`datafarm.sim.tracking`)."""
 
     preroll: float = 0.5
     final_hold: float = 0.4
@@ -207,7 +226,7 @@ class ExecutionConfig:
     drop_checks: int = 3
     reset: bool = True
     gains: ImpedanceGains = field(default_factory=ImpedanceGains)
-    inertia_feedforward: bool = True
+    velocity_weight: float = 0.1
 
     def __post_init__(self) -> None:
         if self.preroll < 0.0 or self.final_hold < 0.0:
@@ -216,12 +235,13 @@ class ExecutionConfig:
             raise ConfigError("ExecutionConfig: tracking_error_max and the force thresholds must be > 0")
         if self.check_every < 1 or self.drop_checks < 1:
             raise ConfigError("ExecutionConfig: check_every and drop_checks must be >= 1")
+        check_velocity_weight(self.velocity_weight)
 
 
 @dataclass(frozen=True)
 class ExecutionFailure:
-    """Why execution stopped: kind ("tracking", "collision", "dropped", "not_grasped"), a message,
-    the plan step index and the time (s since the recording started)."""
+    """Why execution stopped: kind ("limits", "tracking", "collision", "dropped", "not_grasped"),
+    a message, the plan step index and the time (s since the recording started)."""
 
     kind: str
     message: str
@@ -234,17 +254,52 @@ class ExecutionFailure:
 
 
 @dataclass(frozen=True)
+class TrackingStats:
+    """How far the measured joints were from the plan's reference, rad, per joint (7,) each:
+    at the recorded frames (max and median) and at every physics step (max)."""
+
+    frame_max: np.ndarray
+    frame_median: np.ndarray
+    physics_max: np.ndarray
+
+    def to_dict(self) -> dict[str, list[float]]:
+        return {k: [float(v) for v in getattr(self, k)] for k in ("frame_max", "frame_median", "physics_max")}
+
+
+@dataclass(frozen=True)
+class ExecutedLimits:
+    """The executed motion against the Franka's limits, as ratios to them per joint (7,) each:
+    measured velocity (physics rate), acceleration over each control period (checked), and the
+    peak of MuJoCo's joint acceleration within periods (contacts and target steps; recorded only)."""
+
+    velocity_ratio: np.ndarray
+    acceleration_ratio: np.ndarray
+    peak_acceleration_ratio: np.ndarray
+
+    def to_dict(self) -> dict[str, list[float]]:
+        keys = ("velocity_ratio", "acceleration_ratio", "peak_acceleration_ratio")
+        return {k: [float(v) for v in getattr(self, k)] for k in keys}
+
+
+@dataclass(frozen=True)
 class ExecutionResult:
     """The recording, the failure (None if the plan ran to its end) and where the time went.
 
-    tracking_error: (steps,) max |q_ref - q| (rad) per plan step (NaN for steps not reached).
+    q_start: (7,) the configuration the station was reset to (the plan's start in float32; a
+    replay starts there). tracking_error: (steps,) max |q_ref - q| (rad) per plan step (NaN for
+    steps not reached). tracking: `TrackingStats`; limits: `ExecutedLimits`; saturated_frames:
+    frames whose action reached |v| = 1 on some joint (one action could not command enough).
     sim_seconds: simulated time recorded. wall_seconds: wall time of the recorded part;
     render_seconds and capture_seconds are parts of it (physics = wall - capture).
     """
 
     recording: Recording
     failure: ExecutionFailure | None
+    q_start: np.ndarray
     tracking_error: np.ndarray
+    tracking: TrackingStats
+    limits: ExecutedLimits
+    saturated_frames: int
     sim_seconds: float
     wall_seconds: float
     render_seconds: float
@@ -257,6 +312,15 @@ class ExecutionResult:
     @property
     def physics_seconds(self) -> float:
         return self.wall_seconds - self.capture_seconds
+
+    def record(self) -> dict[str, Any]:
+        """The execution's part of an episode's alignment record (JSON-ready)."""
+        return {
+            "q_start": [float(v) for v in self.q_start],
+            "tracking_error": self.tracking.to_dict(),
+            "executed_limits": self.limits.to_dict(),
+            "saturated_frames": self.saturated_frames,
+        }
 
 
 def _geom_owner_name(index: ContactIndex, model: mujoco.MjModel, geom: int) -> str:
@@ -298,95 +362,192 @@ def unexpected_contact(
     return best
 
 
-class _Run:
-    """Mutable state of one execution: time, the current reference, checks and the recorder."""
+@dataclass(frozen=True)
+class PlanReference:
+    """A plan laid out at the physics rate; entry i is the reference after physics step i of the
+    recording (i = 0: its start).
 
-    def __init__(self, station: Station, ctl: Controller, rec: Recorder, cfg: ExecutionConfig, n_steps: int):
-        self.st, self.ctl, self.rec, self.cfg = station, ctl, rec, cfg
+    q, qd: (N + 1, 7) reference positions and velocities. gripper: (N + 1,) the gripper command
+    to send at a frame observed at step i. step: (N + 1,) the plan step that physics step i
+    belongs to (len(plan.steps) for the final hold). step_end: (len(plan.steps),) the physics
+    step at which each plan step ends. num_frames: the frames to record.
+    """
+
+    q: np.ndarray
+    qd: np.ndarray
+    gripper: np.ndarray
+    step: np.ndarray
+    step_end: np.ndarray
+    num_frames: int
+
+
+def _next_frame_step(n: int, dt: float, fps: float) -> int:
+    """The first frame's physics step at or after step n."""
+    k = int(np.floor(n * dt * fps))
+    while frame_step(k, dt, fps) < n:
+        k += 1
+    return frame_step(k, dt, fps)
+
+
+def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F_HZ) -> PlanReference:
+    """Lay `plan` out at physics step dt (see the module docstring) with `final_hold` s at the end.
+
+    An arm segment of duration D takes ceil(D / dt) steps of its spline; a gripper step first
+    holds until the next frame's physics step (its command goes out at that frame), then
+    round(settle / dt) steps. The arrays run on, holding, to the last frame's control period.
+    """
+    q_parts, qd_parts = [plan.q_start[None]], [np.zeros((1, 7))]
+    step_of: list[np.ndarray] = [np.zeros(1, dtype=int)]
+    events: list[tuple[int, float]] = [(0, 0.0)]  # (first physics step, gripper command)
+    ends: list[int] = []
+    n, q_hold = 0, plan.q_start
+
+    def hold(count: int, step: int) -> None:
+        q_parts.append(np.broadcast_to(q_hold, (count, 7)))
+        qd_parts.append(np.zeros((count, 7)))
+        step_of.append(np.full(count, step))
+
+    for i, s in enumerate(plan.steps):
+        if isinstance(s, ArmSegment):
+            count = max(1, int(np.ceil(s.duration / dt - 1e-9)))
+            q, qd, _ = s.reference(dt * np.arange(1, count + 1))
+            q_parts.append(q)
+            qd_parts.append(qd)
+            step_of.append(np.full(count, i))
+            q_hold = q[-1]
+        else:
+            start = _next_frame_step(n, dt, fps)
+            count = start - n + round(s.settle / dt)
+            hold(count, i)
+            events.append((start, s.position))
+        n += count
+        ends.append(n)
+    n_hold = round(final_hold / dt)
+    num_frames = int(np.floor((n + n_hold) * dt * fps + 1e-9)) + 1
+    hold(frame_step(num_frames, dt, fps) - n + 1, len(plan.steps))
+    step = np.concatenate(step_of)
+    starts = np.array([e[0] for e in events])
+    commands = np.array([e[1] for e in events])
+    gripper = commands[np.searchsorted(starts, np.arange(step.shape[0]), side="right") - 1]
+    return PlanReference(
+        np.concatenate(q_parts), np.concatenate(qd_parts), gripper, step, np.array(ends), num_frames
+    )
+
+
+class PlanTracker:
+    """The policy that executes a plan: at frame k, the lead-compensated joint-velocity action
+    toward the reference at frame k + 1 and the gripper command in force at frame k, rounded to
+    float32 (`datafarm.sim.tracking`)."""
+
+    def __init__(self, robot: DroidRobot, ref: PlanReference, velocity_weight: float, fps: float = F_HZ):
+        self.robot, self.ref, self.velocity_weight, self.fps = robot, ref, velocity_weight, fps
+        self.dt = float(robot.station.model.opt.timestep)
+        self.saturated = 0
+
+    def __call__(self, k: int) -> np.ndarray:
+        st, ctl = self.robot.station, self.robot.controller
+        i0, i1 = frame_step(k, self.dt, self.fps), frame_step(k + 1, self.dt, self.fps)
+        T = (i1 - i0) * self.dt
+        Kp, Kd = ctl.joint_gains()
+        response = period_response(ctl.arm_inertia(), Kp, Kd, T)
+        q0 = st.arm_q()
+        x_d = lead_target(q0, st.arm_qd(), self.ref.q[i1], self.ref.qd[i1], response, T, self.velocity_weight)
+        v = joint_delta_to_velocity(x_d - q0).astype(np.float32)
+        self.saturated += bool(np.max(np.abs(v)) >= 1.0)
+        return np.concatenate([v, [np.float32(self.ref.gripper[i0])]]).astype(np.float64)
+
+
+class _Run:
+    """Mutable state of one execution: the checks run after every physics step (`monitor`)."""
+
+    def __init__(
+        self, station: Station, rec: Recorder, cfg: ExecutionConfig, plan: TimedPlan, ref: PlanReference
+    ) -> None:
+        self.st, self.rec, self.cfg, self.plan, self.ref = station, rec, cfg, plan, ref
         self.dt = float(station.model.opt.timestep)
         self.n = 0  # physics steps since the recording started
-        self.frame_dt = 1.0 / rec.config.fps
-        self.q_hold = station.arm_q()
         self.failure: ExecutionFailure | None = None
-        self.error = np.full(n_steps, np.nan)
+        self.error = np.full(len(plan.steps) + 1, np.nan)
+        self.physics_max = np.zeros(7)
+        self.velocity_ratio = np.zeros(7)
+        self.acceleration_ratio = np.zeros(7)
+        self.peak_acceleration_ratio = np.zeros(7)
         self._missing = 0
+        self._step = -1
+        self._frame, self._frame_qd = 0, station.arm_qd()
 
     @property
     def t(self) -> float:
         return self.n * self.dt
 
-    def capture_due(self) -> None:
-        if self.t >= self.rec.num_frames * self.frame_dt - self.dt / 2.0:
-            self.rec.capture(self.t, self.ctl.gripper_command)
+    def label(self, step: int) -> str:
+        return self.plan.steps[step].label if step < len(self.plan.steps) else "final_hold"
 
-    def track(
-        self,
-        q_ref: np.ndarray,
-        qd_ref: np.ndarray,
-        step: int,
-        label: str,
-        holding: str | None,
-        qdd_ref: np.ndarray | None = None,
-    ) -> None:
-        """Follow the reference q_ref, qd_ref, qdd_ref (N, 7) (qdd_ref None: at rest), one physics
-        step per row, checking as it goes."""
-        self.error[step] = np.nan_to_num(self.error[step])
-        for k in range(q_ref.shape[0]):
-            self.ctl.step(q_ref[k], qd_ref[k], qdd_d=None if qdd_ref is None else qdd_ref[k])
-            self.n += 1
-            err = np.abs(q_ref[k] - self.st.arm_q())  # (7,)
-            self.error[step] = max(self.error[step], float(err.max()))
-            if self.n % self.cfg.check_every == 0:
-                self._check(err, step, label, holding)
-            self.capture_due()
-            if self.failure is not None:
-                return
-        self.q_hold = q_ref[-1]
+    def monitor(self, i: int) -> bool:
+        """Checks after physics step i; True when the run must stop."""
+        self.n = i
+        step = int(self.ref.step[i])
+        if step != self._step:
+            self._step, self._missing = step, 0
+        q, qd = self.st.arm_q(), self.st.arm_qd()
+        err = np.abs(self.ref.q[i] - q)  # (7,)
+        self.error[step] = max(np.nan_to_num(self.error[step]), float(err.max()))
+        np.maximum(self.physics_max, err, out=self.physics_max)
+        self._check_limits(i, step, q, qd)
+        holding = getattr(self.plan.steps[step], "holding", None) if step < len(self.plan.steps) else None
+        is_gripper = step < len(self.plan.steps) and isinstance(self.plan.steps[step], GripperStep)
+        if self.failure is None and i % self.cfg.check_every == 0:
+            self._check(err, step, None if is_gripper else holding)
+        grasp_ends = is_gripper and holding is not None and i == self.ref.step_end[step]
+        if self.failure is None and grasp_ends and not self.is_held(holding):  # type: ignore[arg-type]
+            self._fail("not_grasped", f"{holding} is not between the pads after closing", step)
+        return self.failure is not None
 
-    def _fail(self, kind: str, message: str, step: int, label: str) -> None:
+    def _check_limits(self, i: int, step: int, q: np.ndarray, qd: np.ndarray) -> None:
+        v_ratio = np.abs(qd) / LIMITS.v_max
+        np.maximum(self.velocity_ratio, v_ratio, out=self.velocity_ratio)
+        a_peak = np.abs(self.st.data.qacc[self.st.arm_dof]) / LIMITS.a_max
+        np.maximum(self.peak_acceleration_ratio, a_peak, out=self.peak_acceleration_ratio)
+        outside = (q < LIMITS.q_min - LIMIT_TOL) | (q > LIMITS.q_max + LIMIT_TOL)
+        if np.any(outside):
+            j = int(np.argmax(outside))
+            self._fail("limits", f"joint {j + 1} at {q[j]:.4f} rad is outside its range", step)
+        elif v_ratio.max() > 1.0:
+            j = int(np.argmax(v_ratio))
+            self._fail("limits", f"joint {j + 1} moves at {v_ratio[j]:.2f} x its velocity limit", step)
+        if i == frame_step(self._frame + 1, self.dt):
+            period = (i - frame_step(self._frame, self.dt)) * self.dt
+            a_ratio = np.abs(qd - self._frame_qd) / period / LIMITS.a_max
+            np.maximum(self.acceleration_ratio, a_ratio, out=self.acceleration_ratio)
+            self._frame, self._frame_qd = self._frame + 1, qd
+            if self.failure is None and a_ratio.max() > 1.0:
+                j = int(np.argmax(a_ratio))
+                self._fail("limits", f"joint {j + 1} accelerates at {a_ratio[j]:.2f} x its limit", step)
+
+    def _fail(self, kind: str, message: str, step: int) -> None:
         self.failure = ExecutionFailure(
-            kind, f"{message} (step {step} {label!r}, t = {self.t:.2f} s)", step, self.t
+            kind, f"{message} (step {step} {self.label(step)!r}, t = {self.t:.2f} s)", step, self.t
         )
 
-    def _check(self, err: np.ndarray, step: int, label: str, holding: str | None) -> None:
+    def _check(self, err: np.ndarray, step: int, holding: str | None) -> None:
         if err.max() > self.cfg.tracking_error_max:
             j = int(np.argmax(err))
-            self._fail("tracking", f"joint {j + 1} is {err[j]:.3f} rad off the reference", step, label)
+            self._fail("tracking", f"joint {j + 1} is {err[j]:.3f} rad off the reference", step)
             return
         cfg = self.cfg
         what, force = unexpected_contact(
             self.rec.index, self.st.model, self.st.data, cfg.table_force_max, cfg.object_force_max
         )
         if force > 0.0:
-            self._fail("collision", f"{what} with {force:.0f} N", step, label)
+            self._fail("collision", f"{what} with {force:.0f} N", step)
             return
         if holding is not None:
             self._missing = 0 if self.is_held(holding) else self._missing + 1
             if self._missing >= self.cfg.drop_checks:
-                self._fail("dropped", f"{holding} is no longer in the gripper", step, label)
+                self._fail("dropped", f"{holding} is no longer in the gripper", step)
 
     def is_held(self, name: str) -> bool:
         return bool(frame_relations(self.rec.index, self.st.data)[2][self.rec.index.names.index(name)])
-
-    def arm(self, step: int, seg: ArmSegment) -> None:
-        N = max(1, int(np.ceil(seg.duration / self.dt - 1e-9)))
-        q_ref, qd_ref, qdd_ref = seg.reference(self.dt * np.arange(1, N + 1))
-        self._missing = 0
-        self.track(q_ref, qd_ref, step, seg.label, seg.holding, qdd_ref)
-
-    def hold(self, step: int, seconds: float, label: str, holding: str | None) -> None:
-        N = round(seconds / self.dt)
-        if N > 0:
-            q_ref = np.broadcast_to(self.q_hold, (N, 7))
-            self.track(q_ref, np.zeros((N, 7)), step, label, holding)
-
-    def gripper(self, step: int, g: GripperStep) -> None:
-        self.ctl.gripper_command = g.position
-        self.hold(step, g.settle, g.label, None)
-        if self.failure is None and g.holding is not None:
-            mujoco.mj_forward(self.st.model, self.st.data)
-            if not self.is_held(g.holding):
-                self._fail("not_grasped", f"{g.holding} is not between the pads after closing", step, g.label)
 
 
 def _validate_objects(plan: TimedPlan, station: Station) -> None:
@@ -396,6 +557,33 @@ def _validate_objects(plan: TimedPlan, station: Station) -> None:
             raise InputError(
                 f"TimedPlan step {i} ({s.label!r}) holds {s.holding!r}, not an object of the station"
             )
+
+
+def start_configuration(q: np.ndarray) -> np.ndarray:
+    """The configuration (7,) a rollout that should start at q is reset to: q in float32 (a
+    dataset's precision), so that the replay of a recording starts from the same state."""
+    return np.asarray(q, dtype=np.float32).astype(np.float64)
+
+
+def start_robot(station: Station, q0: np.ndarray, cfg: ExecutionConfig) -> DroidRobot:
+    """Reset the station (when `cfg.reset`) to q0 (7,), hold it for `cfg.preroll` s (objects
+    settle; the gripper's linkage moves the arm by up to 3e-7 rad), and return the robot,
+    gripper open."""
+    q0 = np.asarray(q0, dtype=np.float64)
+    if cfg.reset:
+        station.reset(q0)
+    robot = DroidRobot(station, cfg.gains)
+    robot.set_target(q0, 0.0)
+    robot.controller.hold(q0, cfg.preroll)
+    return robot
+
+
+def frame_tracking(recording: Recording, ref: PlanReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Max and median (7,) over the recorded frames of |q - q_ref| at each frame's physics step."""
+    q = recording.episode.joint_position  # (T, 7)
+    steps = [frame_step(k, dt) for k in range(q.shape[0])]
+    err = np.abs(q - ref.q[steps])  # (T, 7)
+    return err.max(axis=0), np.median(err, axis=0)
 
 
 def execute(
@@ -409,32 +597,31 @@ def execute(
     """Run `plan` on `station` (see the module docstring) and return its recording and outcome."""
     cfg = config or ExecutionConfig()
     _validate_objects(plan, station)
-    if cfg.reset:
-        station.reset(plan.q_start)
-    ctl = Controller(station, cfg.gains, cfg.inertia_feedforward)
-    ctl.hold(plan.q_start, cfg.preroll)
-    with Recorder(station, instruction, source, recorder) as rec:
-        run = _Run(station, ctl, rec, cfg, len(plan.steps) + 1)
-        run.q_hold = plan.q_start
+    dt = float(station.model.opt.timestep)
+    rec_cfg = recorder or RecorderConfig()
+    ref = plan_reference(plan, dt, cfg.final_hold, rec_cfg.fps)
+    q0 = start_configuration(plan.q_start)
+    robot = start_robot(station, q0, cfg)
+    with Recorder(station, instruction, source, rec_cfg) as rec:
+        run = _Run(station, rec, cfg, plan, ref)
+        tracker = PlanTracker(robot, ref, cfg.velocity_weight, rec_cfg.fps)
         t0 = time.perf_counter()
-        rec.capture(0.0, ctl.gripper_command)
-        for i, step in enumerate(plan.steps):
-            if isinstance(step, ArmSegment):
-                run.arm(i, step)
-            else:
-                run.gripper(i, step)
-            if run.failure is not None:
-                break
-        if run.failure is None:
-            run.hold(len(plan.steps), cfg.final_hold, "final_hold", None)
+        run_frames(robot, rec, tracker, ref.num_frames, run.monitor, fps=rec_cfg.fps)
         wall = time.perf_counter() - t0
         recording = rec.finish()
-        return ExecutionResult(
-            recording=recording,
-            failure=run.failure,
-            tracking_error=run.error[:-1].copy(),
-            sim_seconds=run.t,
-            wall_seconds=wall,
-            render_seconds=rec.render_seconds,
-            capture_seconds=rec.capture_seconds,
-        )
+    frame_max, frame_median = frame_tracking(recording, ref, dt)
+    return ExecutionResult(
+        recording=recording,
+        failure=run.failure,
+        q_start=q0,
+        tracking_error=run.error[:-1].copy(),
+        tracking=TrackingStats(frame_max, frame_median, run.physics_max.copy()),
+        limits=ExecutedLimits(
+            run.velocity_ratio.copy(), run.acceleration_ratio.copy(), run.peak_acceleration_ratio.copy()
+        ),
+        saturated_frames=tracker.saturated,
+        sim_seconds=run.t,
+        wall_seconds=wall,
+        render_seconds=rec.render_seconds,
+        capture_seconds=rec.capture_seconds,
+    )

@@ -5,15 +5,15 @@ Per recorded frame (`Recorder.capture`):
 * `joint_position` (7) rad and `gripper_position` (0 open .. 1 closed, measured from the 2F-85
   driver joint), `cartesian_position` (6): the TCP site's [x, y, z] and extrinsic x-y-z Euler
   angles [roll, pitch, yaw] (R = Rz(yaw) Ry(pitch) Rx(roll)), as the synthetic corpus records;
-* the commanded gripper position (the executor's current command);
 * optionally the three cameras at 180 x 320 RGB uint8 (rendering is most of the cost, so
   images are taken only at the recording rate and can be switched off);
 * the task objects' state for the rubric (`frame_objects`, `frame_relations`).
 
-`finish()` turns the frames into an `Episode` for `LeRobotWriter` (timestamps k / F, actions
-in DROID's convention: joint velocity (q[k+1] - q[k]) / 0.2 clipped to [-1, 1], the last frame
-repeating the one before, then the gripper command: (T, 8)), the images keyed by the writer's
-feature names, the joint-position actions (q[k+1], the last frame repeated) and the
+`record_action` stores the action sent at that frame (`datafarm.sim.droid.run_frames`): the
+7 joint velocities and the gripper position command, exactly as the robot received them.
+`finish()` turns the frames into an `Episode` for `LeRobotWriter` (timestamps k / F, the sent
+actions (T, 8)), the images keyed by the writer's feature names, the commanded joint targets
+(DROID's `action_dict["joint_position"]`: the measured q plus the action's delta) and the
 `RolloutTrace`.
 
 Contacts are classified once per model (`ContactIndex`): every collision geom belongs to a task
@@ -35,12 +35,11 @@ from datafarm.errors import ConfigError, InputError
 from datafarm.reference.episode import Episode
 from datafarm.robot.model import BASE_BODY, TABLE_GEOM
 from datafarm.sim.control import gripper_position
+from datafarm.sim.droid import ACTION_DIM, F_HZ, joint_velocity_to_delta
 from datafarm.sim.render import CameraRenderer
 from datafarm.sim.station import CAMERAS, EXTERIOR_1, EXTERIOR_2, WRIST, Station
 from datafarm.tasks.rubric import RolloutTrace
 
-F_HZ = 15.0
-DROID_MAX_JOINT_DELTA = 0.2  # rad per 15 Hz step that maps to a joint-velocity action of 1
 # LeRobot feature name of each station camera (the names openpi's DROID example reads).
 IMAGE_FEATURES: dict[str, str] = {
     EXTERIOR_1: "exterior_image_1_left",
@@ -196,15 +195,6 @@ def frame_objects(
     return poses, com, lowest, speed
 
 
-def joint_velocity_actions(q: np.ndarray) -> np.ndarray:
-    """DROID joint-velocity actions (T, 7) of recorded positions q (T, 7): (q[k+1] - q[k]) / 0.2
-    clipped to [-1, 1]; the last frame repeats the one before (zeros for a single frame)."""
-    if q.shape[0] < 2:
-        return np.zeros_like(q)
-    vel = np.clip(np.diff(q, axis=0) / DROID_MAX_JOINT_DELTA, -1.0, 1.0)  # (T - 1, 7)
-    return np.concatenate([vel, vel[-1:]], axis=0)
-
-
 def cartesian_from_tcp(p: np.ndarray, R: np.ndarray) -> np.ndarray:
     """[x, y, z, roll, pitch, yaw] (T, 6) from TCP positions p (T, 3) and rotations R (T, 3, 3)."""
     return np.concatenate([p, Rotation.from_matrix(R).as_euler("xyz")], axis=1)
@@ -234,8 +224,9 @@ class Recording:
 
     episode: the DROID-convention episode (actions (T, 8), cartesian_position (T, 6)).
     images: LeRobot feature name -> (T, 180, 320, 3) uint8, or None when recorded without images.
-    trace: the rubric's `RolloutTrace`. action_joint_position: (T, 7) next recorded q.
-    gripper_command: (T,) commanded gripper position. sim_time: (T,) s, the physics time of each
+    trace: the rubric's `RolloutTrace`. action_joint_position: (T, 7) the commanded joint
+    targets (measured q plus the action's delta). gripper_command: (T,) the gripper command
+    sent. sim_time: (T,) s, the physics time of each
     frame since the recording started (within half a physics step of episode.timestamp).
     """
 
@@ -268,6 +259,7 @@ class Recorder:
         self._renderer = CameraRenderer(station.model, self.config.cameras) if self.config.images else None
         self._frames: dict[str, list[np.ndarray]] = {}
         self._images: dict[str, list[np.ndarray]] = {c: [] for c in self.config.cameras}
+        self._actions: list[np.ndarray] = []
         self.render_seconds = 0.0
         self.capture_seconds = 0.0
 
@@ -279,7 +271,7 @@ class Recorder:
         for key, value in values.items():
             self._frames.setdefault(key, []).append(np.asarray(value, dtype=float).copy())
 
-    def capture(self, sim_time: float, gripper_command: float) -> None:
+    def capture(self, sim_time: float) -> None:
         """Record the current state as the next frame (runs mj_forward so everything is current)."""
         t0 = time.perf_counter()
         st, m, d = self.station, self.station.model, self.station.data
@@ -288,7 +280,7 @@ class Recorder:
         poses, com, lowest, speed = frame_objects(self.index, m, d)
         touching, on_table, held = frame_relations(self.index, d)
         self._append(
-            sim_time=sim_time, q=st.arm_q(), gripper=gripper_position(st), command=gripper_command,
+            sim_time=sim_time, q=st.arm_q(), gripper=gripper_position(st),
             p_tcp=T_tcp[:3, 3], R_tcp=T_tcp[:3, :3], poses=poses, com=com, lowest=lowest, speed=speed,
             touching=touching, on_table=on_table, held=held,
         )  # fmt: skip
@@ -299,14 +291,26 @@ class Recorder:
             self.render_seconds += time.perf_counter() - t1
         self.capture_seconds += time.perf_counter() - t0
 
+    def record_action(self, action: np.ndarray) -> None:
+        """Record the action (8,) sent at the last captured frame."""
+        a = np.asarray(action, dtype=float)
+        if a.shape != (ACTION_DIM,) or len(self._actions) != self.num_frames - 1:
+            raise InputError(
+                f"Recorder.record_action: one action (8,) per captured frame, got {a.shape} "
+                f"with {len(self._actions)} actions for {self.num_frames} frames"
+            )
+        self._actions.append(a.copy())
+
     def _stack(self, key: str) -> np.ndarray:
         return np.stack(self._frames[key])
 
     def finish(self) -> Recording:
-        """The recording so far; InputError if no frame was captured."""
+        """The recording so far; InputError if no frame was captured or a frame has no action."""
         if self.num_frames == 0:
             raise InputError("Recorder.finish: no frame was captured")
-        q, command = self._stack("q"), self._stack("command")  # (T, 7), (T,)
+        if len(self._actions) != self.num_frames:
+            raise InputError(f"Recorder.finish: {self.num_frames} frames but {len(self._actions)} actions")
+        q, actions = self._stack("q"), np.stack(self._actions)  # (T, 7), (T, 8)
         T = q.shape[0]
         episode = Episode(
             joint_position=q,
@@ -315,7 +319,7 @@ class Recorder:
             instruction=self.instruction,
             source=self.source,
             cartesian_position=cartesian_from_tcp(self._stack("p_tcp"), self._stack("R_tcp")),
-            actions=np.concatenate([joint_velocity_actions(q), command[:, None]], axis=1),
+            actions=actions,
         )
         trace = RolloutTrace(
             names=self.index.names, kinds=self.index.kinds, time=episode.timestamp,
@@ -326,8 +330,8 @@ class Recorder:
         images = None
         if self.config.images:
             images = {IMAGE_FEATURES[c]: np.stack(frames) for c, frames in self._images.items()}
-        next_q = np.concatenate([q[1:], q[-1:]], axis=0)
-        return Recording(episode, images, trace, next_q, command, self._stack("sim_time"))
+        target = q + joint_velocity_to_delta(actions[:, :7])
+        return Recording(episode, images, trace, target, actions[:, 7].copy(), self._stack("sim_time"))
 
     def close(self) -> None:
         if self._renderer is not None:
