@@ -7,13 +7,14 @@ and exit code 2; nothing half-written is left behind (writers rename temporary f
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 
 import typer
 
 from datafarm import __version__
-from datafarm.errors import DatafarmError
+from datafarm.errors import DatafarmError, InputError
 
 app = typer.Typer(
     name="datafarm",
@@ -164,6 +165,66 @@ def generate_cmd(
     for stage, secs in summary.per_demo().items():
         table.add_row(f"{stage} per demo", f"{secs:.2f} s")
     Console().print(table)
+
+
+@app.command("replay")
+def replay_cmd(
+    dataset: str = typer.Argument(..., help="A dataset written by `datafarm generate`."),
+    episodes: str | None = typer.Option(
+        None, "--episodes", help="Episode indices to replay, e.g. 0,2,5 or 0-9 (default: all)."
+    ),
+    convention: str = typer.Option(
+        "droid", "--convention", help="droid; a wrong one shows the check fail: absolute, inverted-gripper."
+    ),
+    out: str | None = typer.Option(None, "--out", help="Also write the results as JSON to this file."),
+) -> None:
+    """Replay recorded actions open loop through DROID's interface; score the rubric, report the drift."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from datafarm.jsonutil import write_json_atomic
+    from datafarm.pipeline.replay import replay_dataset
+
+    wanted = parse_indices(episodes) if episodes is not None else None
+    summary = replay_dataset(dataset, wanted, convention, progress=lambda e: typer.echo(_replay_line(e)))
+    table = Table(title=f"datafarm replay {dataset} ({summary.task}, convention {convention})")
+    for col in ("episodes", "reproduced", "replay successes", "median drift (rad)", "max drift (rad)"):
+        table.add_column(col, justify="right")
+    eps = summary.episodes
+    table.add_row(
+        str(len(eps)), f"{sum(e.reproduced for e in eps)} ({100 * summary.reproduced_fraction:.0f} %)",
+        str(sum(e.success for e in eps)), f"{summary.median_drift:.2e}",
+        f"{max((e.drift_max for e in eps), default=float('nan')):.2e}",
+    )  # fmt: skip
+    Console().print(table)
+    if out is not None:
+        write_json_atomic(Path(out), summary.to_dict())
+
+
+def _replay_line(e: object) -> str:
+    from datafarm.pipeline.replay import ReplayedEpisode
+
+    assert isinstance(e, ReplayedEpisode)
+    met = sum(e.subgoals.values())
+    return (
+        f"episode {e.episode_index} (seed {e.seed}): {'success' if e.success else 'failure'} "
+        f"({met}/{len(e.subgoals)} subgoals; recorded {'success' if e.recorded_success else 'failure'}), "
+        f"drift median {e.drift_median:.1e} rad, max {e.drift_max:.1e} rad"
+    )
+
+
+def parse_indices(text: str) -> list[int]:
+    """Episode indices from "0,2,5" or "0-9" (or both, "0-3,7"); InputError naming --episodes."""
+    out: list[int] = []
+    for part in text.split(","):
+        match = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+        if match is None:
+            raise InputError(f"--episodes: {part!r} is not an index or a range like 0-9")
+        lo, hi = int(match.group(1)), int(match.group(2) or match.group(1))
+        if hi < lo:
+            raise InputError(f"--episodes: range {part.strip()!r} is empty")
+        out.extend(range(lo, hi + 1))
+    return out
 
 
 @app.command("report", context_settings={"allow_extra_args": True})

@@ -34,3 +34,7 @@ class BundleVersionError(DataError):
 
 class PlanningError(DatafarmError):
     """The planner could not produce a feasible plan (carries a failure reason)."""
+
+
+class OutputError(DatafarmError):
+    """An output file or folder cannot be written (names the path)."""

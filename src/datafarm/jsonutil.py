@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import math
+import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from datafarm.errors import OutputError
 
 
 def json_safe(value: Any) -> Any:
@@ -22,3 +27,19 @@ def json_safe(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def write_json_atomic(path: Path, value: Any) -> Path:
+    """Write `value` (through `json_safe`) as indented JSON to `path` via a temporary file in the
+    same folder and a rename, so the file is never left half-written. OutputError when the
+    folder cannot be written."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(json_safe(value), indent=2) + "\n")
+        os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
+    return path
