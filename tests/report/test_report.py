@@ -279,6 +279,39 @@ def _lines_log() -> list[dict[str, Any]]:
     ]
 
 
+def _execution_row(i: int) -> dict[str, Any]:
+    """An alignment record whose execution entry has tracking errors (i + 1) x 1e-4 rad (median)
+    and (i + 1) x 1e-3 rad (max) on joint j + 1 scaled by (j + 1)."""
+    joints = np.arange(1, 8)
+    return {
+        "episode_index": i,
+        "execution": {
+            "tracking_error": {
+                "frame_median": ((i + 1) * 1e-4 * joints).tolist(),
+                "frame_max": ((i + 1) * 1e-3 * joints).tolist(),
+                "physics_max": ((i + 1) * 1e-3 * joints).tolist(),
+            },
+            "executed_limits": {
+                "velocity_ratio": [0.1 + 0.01 * i] * 7,
+                "acceleration_ratio": [0.2 + 0.02 * i] * 7,
+                "peak_acceleration_ratio": [0.9] * 7,
+            },
+            "saturated_frames": i % 2,
+        },
+    }
+
+
+def test_execution_summary_of_alignment_records() -> None:
+    out = m.execution_summary([_execution_row(i) for i in range(10)] + [{"episode_index": 10}])
+    assert out is not None and out["episodes"] == 10
+    np.testing.assert_allclose(out["frame_median"], 5.5e-4 * np.arange(1, 8))  # median of 1..10
+    np.testing.assert_allclose(out["frame_max"], 10e-3 * np.arange(1, 8))
+    assert out["velocity_ratio_max"] == pytest.approx(0.19)
+    assert out["acceleration_ratio_max"] == pytest.approx(0.38)
+    assert out["saturated_frames"] == 5
+    assert m.execution_summary([{"episode_index": 0}]) is None
+
+
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     root = tmp_path_factory.mktemp("report_inputs")
@@ -291,7 +324,7 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
                            provenance={"config": {"task": "plate", "mode": "datafarm"}})  # fmt: skip
     teleop.add_episodes(list(synthesize(10, seed=5, cfg=TINY_SYNTH)))
     _write_jsonl(root / "teleop/meta/generate_log.jsonl", _plate_log())
-    _write_jsonl(root / "teleop/meta/alignment.jsonl", [{"episode_index": i} for i in range(10)])
+    _write_jsonl(root / "teleop/meta/alignment.jsonl", [_execution_row(i) for i in range(10)])
     rng = np.random.default_rng(0)
     lines = LeRobotWriter(root / "lines", DatasetSpec(version="v2.1"),
                           provenance={"config": {"task": "tray", "mode": "raw"}})  # fmt: skip
@@ -398,6 +431,10 @@ def test_generation_outcomes_per_task_come_from_the_logs(report: dict[str, Any])
     assert tele["dataset"]["task"] == "plate" and tele["dataset"]["episodes"] == 10
     text = (report["out"] / "report.md").read_text()
     assert "| plate | teleop | datafarm | 12 | 83 % | 97 % | 4.32 |" in text
+    # The execution records of the teleop source (the lines source has none).
+    assert set(metrics["execution"]) == {"teleop"} and metrics["execution"]["teleop"]["episodes"] == 10
+    assert "## Execution: tracking error and limits" in text
+    assert "| teleop | 10 | 0.55 1.10 1.65 2.20 2.75 3.30 3.85 | 10.00 20.00" in text
 
 
 def test_histograms_and_counts_in_the_metrics_agree(report: dict[str, Any], inputs: dict[str, Any]) -> None:

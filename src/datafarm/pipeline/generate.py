@@ -20,7 +20,8 @@ as `DIR/meta/generate_log.jsonl`.
 Modes (`datafarm.pipeline.alignment`): `raw`, the three ablations and `datafarm`; every mode but
 `raw` needs `model` (a `ReferenceModel` bundle), which `raw` uses only to fill in the alignment
 record. Each written episode's alignment record goes to `DIR/meta/alignment.jsonl` (one JSON
-object per line, with its `episode_index` and `seed`).
+object per line, with its `episode_index`, `seed` and `execution`: the tracking error of the
+executed motion per joint and its ratios to the joint limits, `ExecutionResult.record`).
 """
 
 from __future__ import annotations
@@ -188,12 +189,13 @@ def attempt(
     t1 = time.perf_counter()
     rec = ex.recording
     prepared = prepare_episode(rec.episode, rec.images, spec) if spec is not None else None
-    alignment = json_safe(alignment_record(result, model, mode, hooks.clock.seconds) | {"seed": seed})
-    record = AttemptRecord(
+    record = alignment_record(result, model, mode, hooks.clock.seconds)
+    alignment = json_safe(record | {"seed": seed, "execution": ex.record()})
+    attempt_record = AttemptRecord(
         seed, "success", "", _stage_times(plan_s, ex, time.perf_counter() - t1), rec.num_frames,
         dict(rubric.subgoals),
     )  # fmt: skip
-    return AttemptOutcome(record, prepared, alignment)
+    return AttemptOutcome(attempt_record, prepared, alignment)
 
 
 # ---------------------------------------------------------------- worker processes

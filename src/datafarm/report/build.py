@@ -139,6 +139,11 @@ DEFINITIONS = {
     "seconds_per_demo": "all logged attempts' seconds (plan + execute + render + write) / successes",
     "speed_profile": "joint speed over normalised time of strokes between gripper events (median, 25 and "
     "75 %)",
+    "tracking_error": "|q_measured - q_planned| per joint at the recorded frames of the executed "
+    "demonstrations (the plan executed through DROID's 15 Hz joint-velocity interface): the median over "
+    "episodes of each episode's median, and the largest over episodes of each episode's max; executed "
+    "velocity and acceleration (the change of measured velocity over a 15 Hz period) as ratios to the "
+    "joint limits; frames whose action saturated at |v| = 1",
 }
 
 
@@ -294,7 +299,9 @@ def read_generate_log(path: Path) -> list[dict[str, Any]]:
 def read_meta(root: Path) -> dict[str, Any]:
     """Task, mode, generation outcomes and alignment-record count of a generated dataset (the
     files that are absent give None)."""
-    meta: dict[str, Any] = {"task": None, "mode": None, "generation": None, "alignment_records": None}
+    meta: dict[str, Any] = {
+        "task": None, "mode": None, "generation": None, "alignment_records": None, "execution": None,
+    }  # fmt: skip
     prov_path = root / "meta" / "datafarm.json"
     if prov_path.is_file():
         prov = _read_json(prov_path)
@@ -306,7 +313,9 @@ def read_meta(root: Path) -> dict[str, Any]:
         meta["generation"] = m.task_outcomes(read_generate_log(log_path))
     align_path = root / "meta" / "alignment.jsonl"
     if align_path.is_file():
-        meta["alignment_records"] = len(read_jsonl(align_path))
+        rows = read_jsonl(align_path)
+        meta["alignment_records"] = len(rows)
+        meta["execution"] = m.execution_summary(rows)
     return meta
 
 
@@ -678,6 +687,7 @@ def _assemble(
         "sources": per,
         "sanity": {k: per[REFERENCE][f"{k}"] for k in ("config_inside_share", "embedding_inside_share")},
         "tasks": _tasks(sources),
+        "execution": {n: s.meta["execution"] for n, s in sources.items() if s.meta.get("execution")},
         "spaces": {k: _space_metrics(s, cfg) for k, s in spaces.items()},
         "histograms": hist,
         "definitions": DEFINITIONS,

@@ -119,6 +119,39 @@ def tasks_table(metrics: dict[str, Any]) -> list[str]:
     return table(header, rows)
 
 
+def _mrad(values: Sequence[float]) -> str:
+    return " ".join(f"{1e3 * v:.2f}" for v in values)
+
+
+def execution_table(metrics: dict[str, Any]) -> list[str]:
+    """Per generated source: the tracking error of the executed demonstrations per joint and
+    the executed motion against the limits."""
+    rows = [
+        [
+            name,
+            str(e["episodes"]),
+            _mrad(e["frame_median"]),
+            _mrad(e["frame_max"]),
+            fmt(e["velocity_ratio_max"]),
+            fmt(e["acceleration_ratio_max"]),
+            str(e["saturated_frames"]),
+        ]
+        for name, e in metrics.get("execution", {}).items()
+    ]
+    if not rows:
+        return ["No source has execution records in meta/alignment.jsonl."]
+    header = [
+        "source",
+        "episodes",
+        "tracking median, joints 1-7 (mrad)",
+        "tracking max, joints 1-7 (mrad)",
+        "max velocity / limit",
+        "max acceleration / limit",
+        "saturated frames",
+    ]
+    return table(header, rows)
+
+
 def descriptor_table(metrics: dict[str, Any]) -> list[str]:
     names = list(metrics["sources"])
     rows = [
@@ -159,6 +192,10 @@ def render_markdown(metrics: dict[str, Any]) -> str:
         "## Generation per task",
         "",
         *tasks_table(metrics),
+        "",
+        "## Execution: tracking error and limits",
+        "",
+        *execution_table(metrics),
         "",
     ]
     for fname, (title, caption) in metrics["figures"].items():

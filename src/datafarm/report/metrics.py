@@ -326,6 +326,28 @@ def task_outcomes(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     }
 
 
+def execution_summary(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The executed motion of a dataset's episodes from their alignment records' `execution`
+    entries (None when no record has one): per joint (7,), the median over episodes of the frame
+    tracking error's median and the max of its max (rad); the largest executed velocity and
+    acceleration ratios to the joint limits; frames whose action saturated."""
+    execs = [r["execution"] for r in rows if isinstance(r.get("execution"), Mapping)]
+    if not execs:
+        return None
+
+    def stack(group: str, key: str) -> np.ndarray:
+        return np.array([e[group][key] for e in execs], dtype=float)  # (episodes, 7)
+
+    return {
+        "episodes": len(execs),
+        "frame_median": np.median(stack("tracking_error", "frame_median"), axis=0).tolist(),
+        "frame_max": stack("tracking_error", "frame_max").max(axis=0).tolist(),
+        "velocity_ratio_max": float(stack("executed_limits", "velocity_ratio").max()),
+        "acceleration_ratio_max": float(stack("executed_limits", "acceleration_ratio").max()),
+        "saturated_frames": int(sum(int(e.get("saturated_frames", 0)) for e in execs)),
+    }
+
+
 __all__ = [
     "F_HZ",
     "PROFILE_POINTS",
@@ -337,6 +359,7 @@ __all__ = [
     "endpoint_configs",
     "episode_halves",
     "event_frames",
+    "execution_summary",
     "fit_kde",
     "fit_pca",
     "hdr_level",
