@@ -2,8 +2,8 @@
 
 Under DROID's interface (`datafarm.sim.droid`) a command is a joint target held for one control
 period T = 1/15 s, and the impedance controller (`datafarm.sim.control`) only goes part of the
-way toward it in that time: from rest, 5-34 % of a step per joint with Polymetis' joint gains
-alone and more with the Cartesian part (`tests/sim/test_droid.py` measures it). Commanding the
+way toward it in that time: from rest at HOME, 15-41 % of a step per joint with Polymetis'
+hybrid gains and 5-36 % with its joint gains alone (`tests/sim/test_droid.py` measures it). Commanding the
 plan's next position therefore leaves the arm lagging, so we command the target that the
 controller's own dynamics carry to the plan.
 
@@ -16,13 +16,15 @@ the end of the period are affine in x_d:
     x(T) = (I - P11) x_d + P11 x0 + P12 v0,    v(T) = -P21 x_d + P21 x0 + P22 v0.
 
 `lead_target` picks the x_d whose predicted end state is closest, in least squares, to the
-plan's position and velocity at the next frame (velocity weighted by `velocity_weight`, in
-units of T, so a velocity error of T^-1 rad/s counts as much as 1 rad of position error times
-sqrt(weight)). The position alone would be matched exactly, but that leaves the end velocity
-free and the sampled loop rings at the Nyquist rate; a small velocity weight (0.1) damps it at
-a cost of about 1e-4 rad of frame error (measured on plate, tray and sort plans: median frame
-error 1e-4 rad, max 3e-2 rad where a placed object pushes back). The prediction is from the
-measured state, so its error does not accumulate: each command aims at the plan again.
+plan's position and velocity at the next frame (the velocity error times T, the travel it
+makes in a period, weighted by sqrt(velocity_weight)). The position alone could be matched
+exactly, but that leaves the end velocity free and the commands chatter. Measured on tray
+seed 0's raw plan (`velocity_weight` 0 / 0.1 / 1): frame error median 3e-5 / 8e-5 / 5e-4 rad
+and max 0.019 / 0.027 / 0.049 rad (where a placed object pushes back); the action's second
+difference changes sign on 23 / 15 / 13 % of frames; the executed acceleration per period
+peaks at 0.76 / 0.50 / 0.44 of the joint limit; 0.1 is the default. The prediction starts
+from the measured state, so its error does not accumulate: each command aims at the plan
+again.
 """
 
 from __future__ import annotations
