@@ -182,10 +182,12 @@ def replay_cmd(
     from rich.console import Console
     from rich.table import Table
 
-    from datafarm.jsonutil import write_json_atomic
+    from datafarm.jsonutil import check_output_file, write_json_atomic
     from datafarm.pipeline.replay import replay_dataset
 
     wanted = parse_indices(episodes) if episodes is not None else None
+    if out is not None:
+        check_output_file(Path(out))
     summary = replay_dataset(dataset, wanted, convention, progress=lambda e: typer.echo(_replay_line(e)))
     table = Table(title=f"datafarm replay {dataset} ({summary.task}, convention {convention})")
     for col in ("episodes", "reproduced", "replay successes", "median drift (rad)", "max drift (rad)"):

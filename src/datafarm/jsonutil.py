@@ -43,3 +43,17 @@ def write_json_atomic(path: Path, value: Any) -> Path:
         tmp.unlink(missing_ok=True)
         raise OutputError(f"{path}: cannot write ({exc.strerror})") from None
     return path
+
+
+def check_output_file(path: Path) -> Path:
+    """OutputError unless a file can be written at `path` (checked before any work starts): it
+    must not be a folder, and its folder must exist or be creatable and be writable."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputError(f"{path}: is a folder, expected a file name")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise OutputError(f"{path}: cannot write there ({parent} is not a writable folder)")
+    return path

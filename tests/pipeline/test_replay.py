@@ -11,7 +11,7 @@ import pytest
 from typer.testing import CliRunner
 
 from datafarm.cli import app, parse_indices
-from datafarm.errors import DataError, InputError
+from datafarm.errors import DataError, InputError, OutputError
 from datafarm.pipeline.replay import replay_dataset, replay_episode
 from datafarm.sim.execute import ExecutionResult, execute
 from datafarm.sim.station import Station
@@ -56,6 +56,10 @@ def test_a_wrong_convention_does_not_reproduce_it(scripted_pick: ExecutionResult
 def test_replay_needs_a_generated_dataset(tmp_path: Path) -> None:
     with pytest.raises(DataError, match=r"datafarm\.json: not found"):
         replay_dataset(tmp_path)
+    bad = CliRunner().invoke(app, ["replay", str(tmp_path), "--out", str(tmp_path)])
+    assert isinstance(bad.exception, OutputError) and "is a folder" in str(bad.exception)
+    bad = CliRunner().invoke(app, ["replay", str(tmp_path), "--episodes", "3-1"])
+    assert isinstance(bad.exception, InputError) and "range '3-1' is empty" in str(bad.exception)
     with pytest.raises(InputError, match="--convention"):
         replay_dataset(tmp_path, convention="backwards")
     assert parse_indices("0-3,7") == [0, 1, 2, 3, 7]

@@ -226,8 +226,8 @@ class Recording:
     images: LeRobot feature name -> (T, 180, 320, 3) uint8, or None when recorded without images.
     trace: the rubric's `RolloutTrace`. action_joint_position: (T, 7) the commanded joint
     targets (measured q plus the action's delta). gripper_command: (T,) the gripper command
-    sent. sim_time: (T,) s, the physics time of each
-    frame since the recording started (within half a physics step of episode.timestamp).
+    sent. sim_time: (T,) s, the physics time of each frame since the recording started (within
+    half a physics step of episode.timestamp).
     """
 
     episode: Episode
