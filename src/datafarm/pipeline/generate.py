@@ -2,8 +2,9 @@
 
 For generation seeds `seed, seed + 1, ...` (evaluation seeds are never used: `generation_seeds`
 raises before reaching them) each attempt samples the task's initial scene, plans it
-(`datafarm.planning.tamp.plan_task`), executes the timed plan in a fresh `Station` under joint
-impedance while recording at 15 Hz (`datafarm.sim.execute.execute`), and scores the recording's
+(`datafarm.planning.tamp.plan_task`), executes the timed plan in a fresh `Station` through
+DROID's 15 Hz action interface, recording the actions it sends (`datafarm.sim.execute.execute`),
+and scores the recording's
 trace with the task's rubric. Only rubric successes are written to the dataset
 (`LeRobotWriter.add_episode`, committed atomically one by one); every failure is counted by
 reason ("no skeleton", "no placement", "no IK", "motion failure", "execution failure",
