@@ -21,6 +21,7 @@ from datafarm.sim.execute import (
     TimedPlan,
     execute,
     min_jerk_segment,
+    plan_reference,
 )
 from datafarm.sim.objects import PlushToy, get_kind
 from datafarm.sim.recorder import RecorderConfig
@@ -95,9 +96,10 @@ def test_short_plan_tracks_and_records_at_15hz() -> None:
     assert result.tracking_error.shape == (4,) and np.all(result.tracking_error < 0.01)
     assert np.all(result.tracking.frame_median < 1e-3) and np.all(result.tracking.frame_max < 5e-3)
     assert result.saturated_frames == 0
-    # The close waits for the next frame (23, t = 1.533 s; the approach ends at 1.5 s); the open
-    # goes out at frame 32 (2.133 s); 4.634 s in all with the hold, so 70 frames, the last
-    # frame's command applied for its whole period (to physics step 2333, 4.666 s).
+    # The close goes out at the frame nearest the approach's end (1.5 s, halfway between frames
+    # 22 and 23: the later, 1.533 s), the open at frame 32 (2.133 s, nearest 2.1 s); 4.6 s in
+    # all with the hold, so 70 frames, the last frame's command applied for its whole period (to
+    # physics step 2333, 4.666 s).
     assert result.sim_seconds == pytest.approx(4.666, abs=1e-9)
     rec = result.recording
     ep = rec.episode
@@ -304,3 +306,16 @@ def test_plan_validation() -> None:
     np.testing.assert_allclose(q_mid[0], (HOME + Q_NEAR) / 2, atol=1e-12)
     np.testing.assert_allclose(q_mid[1], Q_NEAR, atol=1e-12)  # clamped to the end
     np.testing.assert_allclose(qd_mid[0], (Q_NEAR - HOME) / 2, atol=1e-12)
+
+
+@pytest.mark.parametrize(("duration", "frame"), [(1.49, 22), (1.5, 23), (1.51, 23), (1.55, 23), (1.57, 24)])
+def test_a_gripper_command_goes_out_at_the_nearest_frame(duration: float, frame: int) -> None:
+    """Actions change only at frames (1/15 s): a gripper step starting at `duration` s takes the
+    frame nearest it (the later on a tie), and the plan's timing is kept."""
+    plan = TimedPlan((min_jerk_segment(HOME, Q_NEAR, duration), GripperStep(1.0, 0.6)))
+    ref = plan_reference(plan, 0.002, final_hold=0.0)
+    first_closed = int(np.argmax(ref.gripper > 0.5))
+    assert first_closed == round(frame / 15 / 0.002)
+    assert ref.step_end[0] == math.ceil(duration / 0.002 - 1e-9)  # the arm segment, unchanged
+    assert ref.step_end[1] - ref.step_end[0] == 300  # the settle, whole
+    assert ref.num_frames == math.floor(ref.step_end[1] * 0.002 * 15 + 1e-9) + 1

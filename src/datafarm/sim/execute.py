@@ -17,8 +17,8 @@ trajectories densely (the control rate, or at least a few tens of Hz) and start 
 segment at rest. `min_jerk_segment` builds such a segment between two configurations.
 
 `execute` lays the plan out at the physics rate (`plan_reference`: the reference position,
-velocity and gripper command at every 2 ms step; a gripper command waits for the next frame, the
-arm holding still until then, so that it is sent whole at a control period), resets the station
+velocity and gripper command at every 2 ms step; a gripper command goes out at the frame
+nearest the start of its step, since actions change only at frames), resets the station
 to the plan's start and holds still for `preroll` seconds (objects settle, not recorded). Then it
 drives the robot exactly as a policy would (`datafarm.sim.droid.run_frames`): at every 1/15 s
 frame it records the observation, chooses the joint-velocity action whose target the
@@ -381,20 +381,19 @@ class PlanReference:
     num_frames: int
 
 
-def _next_frame_step(n: int, dt: float, fps: float) -> int:
-    """The first frame's physics step at or after step n."""
+def _nearest_frame_step(n: int, dt: float, fps: float) -> int:
+    """The physics step of the frame nearest physics step n (the later one on a tie)."""
     k = int(np.floor(n * dt * fps))
-    while frame_step(k, dt, fps) < n:
-        k += 1
-    return frame_step(k, dt, fps)
+    return min((frame_step(k, dt, fps), frame_step(k + 1, dt, fps)), key=lambda i: (abs(i - n), -i))
 
 
 def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F_HZ) -> PlanReference:
     """Lay `plan` out at physics step dt (see the module docstring) with `final_hold` s at the end.
 
-    An arm segment of duration D takes ceil(D / dt) steps of its spline; a gripper step first
-    holds until the next frame's physics step (its command goes out at that frame), then
-    round(settle / dt) steps. The arrays run on, holding, to the last frame's control period.
+    An arm segment of duration D takes ceil(D / dt) steps of its spline; a gripper step
+    round(settle / dt) steps, its command in force from the frame nearest its start (at most
+    half a control period early or late: actions change only at frames). The arrays run on,
+    holding, to the last frame's control period.
     """
     q_parts, qd_parts = [plan.q_start[None]], [np.zeros((1, 7))]
     step_of: list[np.ndarray] = [np.zeros(1, dtype=int)]
@@ -416,10 +415,9 @@ def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F
             step_of.append(np.full(count, i))
             q_hold = q[-1]
         else:
-            start = _next_frame_step(n, dt, fps)
-            count = start - n + round(s.settle / dt)
+            count = round(s.settle / dt)
             hold(count, i)
-            events.append((start, s.position))
+            events.append((max(_nearest_frame_step(n, dt, fps), events[-1][0]), s.position))
         n += count
         ends.append(n)
     n_hold = round(final_hold / dt)
