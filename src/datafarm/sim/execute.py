@@ -215,7 +215,8 @@ def min_jerk_segment(
 class ExecutionConfig:
     """Executor settings (seconds, radians, newtons). gains: the robot's impedance controller
     (Polymetis' defaults). velocity_weight: how much the command choice weighs the plan's
-    velocity at the next frame against its position (`datafarm.sim.tracking`)."""
+    velocity at the next frame against its position; correction: the share of the arm's
+    deviation from the plan that one command corrects (both `datafarm.sim.tracking`)."""
 
     preroll: float = 0.5
     final_hold: float = 0.4
@@ -227,6 +228,7 @@ class ExecutionConfig:
     reset: bool = True
     gains: ImpedanceGains = field(default_factory=ImpedanceGains)
     velocity_weight: float = 0.1
+    correction: float = 0.7
 
     def __post_init__(self) -> None:
         if self.preroll < 0.0 or self.final_hold < 0.0:
@@ -236,6 +238,8 @@ class ExecutionConfig:
         if self.check_every < 1 or self.drop_checks < 1:
             raise ConfigError("ExecutionConfig: check_every and drop_checks must be >= 1")
         check_velocity_weight(self.velocity_weight)
+        if not 0.0 < self.correction <= 1.0:
+            raise ConfigError(f"ExecutionConfig.correction must be in (0, 1], got {self.correction}")
 
 
 @dataclass(frozen=True)
@@ -434,11 +438,14 @@ def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F
 
 class PlanTracker:
     """The policy that executes a plan: at frame k, the lead-compensated joint-velocity action
-    toward the reference at frame k + 1 and the gripper command in force at frame k, rounded to
-    float32 (`datafarm.sim.tracking`)."""
+    toward the reference at frame k + 1 (less the share 1 - correction of the arm's deviation
+    now) and the gripper command in force at frame k, rounded to float32 (`datafarm.sim.tracking`)."""
 
-    def __init__(self, robot: DroidRobot, ref: PlanReference, velocity_weight: float, fps: float = F_HZ):
-        self.robot, self.ref, self.velocity_weight, self.fps = robot, ref, velocity_weight, fps
+    def __init__(
+        self, robot: DroidRobot, ref: PlanReference, cfg: ExecutionConfig, fps: float = F_HZ
+    ) -> None:
+        self.robot, self.ref, self.fps = robot, ref, fps
+        self.velocity_weight, self.correction = cfg.velocity_weight, cfg.correction
         self.dt = float(robot.station.model.opt.timestep)
         self.saturated = 0
 
@@ -449,7 +456,8 @@ class PlanTracker:
         Kp, Kd = ctl.joint_gains()
         response = period_response(ctl.arm_inertia(), Kp, Kd, T)
         q0 = st.arm_q()
-        x_d = lead_target(q0, st.arm_qd(), self.ref.q[i1], self.ref.qd[i1], response, T, self.velocity_weight)
+        aim = self.ref.q[i1] + (1.0 - self.correction) * (q0 - self.ref.q[i0])
+        x_d = lead_target(q0, st.arm_qd(), aim, self.ref.qd[i1], response, T, self.velocity_weight)
         v = joint_delta_to_velocity(x_d - q0).astype(np.float32)
         self.saturated += bool(np.max(np.abs(v)) >= 1.0)
         return np.concatenate([v, [np.float32(self.ref.gripper[i0])]]).astype(np.float64)
@@ -602,7 +610,7 @@ def execute(
     robot = start_robot(station, q0, cfg)
     with Recorder(station, instruction, source, rec_cfg) as rec:
         run = _Run(station, rec, cfg, plan, ref)
-        tracker = PlanTracker(robot, ref, cfg.velocity_weight, rec_cfg.fps)
+        tracker = PlanTracker(robot, ref, cfg, rec_cfg.fps)
         t0 = time.perf_counter()
         run_frames(robot, rec, tracker, ref.num_frames, run.monitor, fps=rec_cfg.fps)
         wall = time.perf_counter() - t0

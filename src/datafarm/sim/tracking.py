@@ -19,12 +19,22 @@ the end of the period are affine in x_d:
 plan's position and velocity at the next frame (the velocity error times T, the travel it
 makes in a period, weighted by sqrt(velocity_weight)). The position alone could be matched
 exactly, but that leaves the end velocity free and the commands chatter. Measured on tray
-seed 0's raw plan (`velocity_weight` 0 / 0.1 / 1): frame error median 3e-5 / 8e-5 / 5e-4 rad
-and max 0.019 / 0.027 / 0.049 rad (where a placed object pushes back); the action's second
-difference changes sign on 23 / 15 / 13 % of frames; the executed acceleration per period
-peaks at 0.76 / 0.50 / 0.44 of the joint limit; 0.1 is the default. The prediction starts
-from the measured state, so its error does not accumulate: each command aims at the plan
-again.
+seed 0's raw plan (`velocity_weight` 0 / 0.1 / 1, correcting all of the deviation): frame
+error median 3e-5 / 8e-5 / 5e-4 rad and max 0.019 / 0.027 / 0.049 rad (where a placed object
+pushes back); the action's second difference changes sign on 23 / 15 / 13 % of frames; the
+executed acceleration per period peaks at 0.76 / 0.50 / 0.44 of the joint limit; 0.1 is the
+default. The prediction starts from the measured state, so its error does not accumulate:
+each command aims at the plan again.
+
+Where the arm is off the plan because something pushes it (a placed object pressed into its
+support), aiming at the plan in one period commands offsets several times the deviation (the
+inverse of the share of a step the controller covers); when the contact lets go, the arm
+springs back. So the executor aims at the plan's next position plus the share
+1 - `correction` of the deviation now, correcting 70 % of it per period by default. Measured
+(raw plans; correction 1 / 0.7 / 0.5): tray seed 8, where the brown plush is pressed into the
+tray and released, the executed acceleration per period peaks at 1.04 / 0.63 / 0.47 of joint
+2's limit (1.04 fails the limit check); tray seed 0, frame error max 0.028 / 0.037 / 0.050 rad
+(0.05 is the executor's tracking limit) and median 8e-5 / 1.2e-4 / 1.6e-4 rad.
 """
 
 from __future__ import annotations
