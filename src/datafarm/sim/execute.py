@@ -471,6 +471,7 @@ class _Run:
     ) -> None:
         self.st, self.rec, self.cfg, self.plan, self.ref = station, rec, cfg, plan, ref
         self.dt = float(station.model.opt.timestep)
+        self.fps = rec.config.fps
         self.n = 0  # physics steps since the recording started
         self.failure: ExecutionFailure | None = None
         self.error = np.full(len(plan.steps) + 1, np.nan)
@@ -521,8 +522,8 @@ class _Run:
         elif v_ratio.max() > 1.0:
             j = int(np.argmax(v_ratio))
             self._fail("limits", f"joint {j + 1} moves at {v_ratio[j]:.2f} x its velocity limit", step)
-        if i == frame_step(self._frame + 1, self.dt):
-            period = (i - frame_step(self._frame, self.dt)) * self.dt
+        if i == frame_step(self._frame + 1, self.dt, self.fps):
+            period = (i - frame_step(self._frame, self.dt, self.fps)) * self.dt
             a_ratio = np.abs(qd - self._frame_qd) / period / LIMITS.a_max
             np.maximum(self.acceleration_ratio, a_ratio, out=self.acceleration_ratio)
             self._frame, self._frame_qd = self._frame + 1, qd
@@ -584,10 +585,12 @@ def start_robot(station: Station, q0: np.ndarray, cfg: ExecutionConfig) -> Droid
     return robot
 
 
-def frame_tracking(recording: Recording, ref: PlanReference, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def frame_tracking(
+    recording: Recording, ref: PlanReference, dt: float, fps: float = F_HZ
+) -> tuple[np.ndarray, np.ndarray]:
     """Max and median (7,) over the recorded frames of |q - q_ref| at each frame's physics step."""
     q = recording.episode.joint_position  # (T, 7)
-    steps = [frame_step(k, dt) for k in range(q.shape[0])]
+    steps = [frame_step(k, dt, fps) for k in range(q.shape[0])]
     err = np.abs(q - ref.q[steps])  # (T, 7)
     return err.max(axis=0), np.median(err, axis=0)
 
@@ -615,7 +618,7 @@ def execute(
         run_frames(robot, rec, tracker, ref.num_frames, run.monitor, fps=rec_cfg.fps)
         wall = time.perf_counter() - t0
         recording = rec.finish()
-    frame_max, frame_median = frame_tracking(recording, ref, dt)
+    frame_max, frame_median = frame_tracking(recording, ref, dt, rec_cfg.fps)
     return ExecutionResult(
         recording=recording,
         failure=run.failure,
