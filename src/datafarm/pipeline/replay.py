@@ -37,6 +37,7 @@ import numpy as np
 from datafarm.errors import DataError, InputError
 from datafarm.reference.episode import Episode
 from datafarm.reference.readers import read_episodes
+from datafarm.report.build import read_generate_log, read_jsonl
 from datafarm.sim.droid import DroidRobot, run_frames
 from datafarm.sim.execute import ExecutionConfig, start_configuration, start_robot
 from datafarm.sim.recorder import Recorder, RecorderConfig
@@ -97,14 +98,7 @@ class ReplaySummary:
 def _jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         raise DataError(f"{path}: not found (replay needs a dataset written by `datafarm generate`)")
-    rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), start=1):
-        if line.strip():
-            try:
-                rows.append(json.loads(line))
-            except json.JSONDecodeError as exc:
-                raise DataError(f"{path}: line {lineno}: not valid JSON ({exc.msg})") from None
-    return rows
+    return read_jsonl(path)
 
 
 def dataset_task(root: Path) -> str:
@@ -142,7 +136,7 @@ def recorded_subgoals(root: Path) -> dict[int, dict[str, bool]]:
     path = root / "meta" / "generate_log.jsonl"
     if not path.is_file():
         return {}
-    rows = [r for r in _jsonl(path) if r.get("outcome") == "success"]
+    rows = [r for r in read_generate_log(path) if r["outcome"] == "success"]
     return {int(r["seed"]): dict(r.get("subgoals", {})) for r in rows}
 
 
