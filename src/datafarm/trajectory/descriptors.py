@@ -1,60 +1,90 @@
 """The paper's 113 motion descriptors f(xi) (appendix, "Motion descriptors" tables).
 
 They are the targets of the encoder's auxiliary head: 14 descriptors for each of the 7 joints
-(98 entries) and 15 whole-trajectory descriptors. All are computed from configurations sampled
-uniformly at ``fs`` (F = 15 Hz), with v, a, j = D q, D^2 q, D^3 q by the central differences of
-`datafarm.trajectory.features` (as ``numpy.gradient`` with ``edge_order=2``: second order,
-one-sided at the ends).
+(98 entries) and 15 whole-trajectory descriptors. The paper's tables name each descriptor and
+its formula but leave the preparation of the signals open; every such choice here follows the
+authors' public release (`SamratSahoo/DATAFARM`, ``encoder/features.py``, ``fingerprint``), so
+that our descriptors are the ones their encoder was trained on (issue 21). Where the release
+returns NaN (and imputes the batch's column median afterwards), we return a fixed finite value,
+listed below, because a descriptor must not depend on which other crops share its batch.
 
 Naming and order (`DESCRIPTOR_NAMES`): **name-major** -- the 14 per-joint names, each for joints
 1..7 (``vel_mean_j1, ..., vel_mean_j7, vel_std_j1, ...``), then the 15 whole-trajectory names.
 
-Definitions where the paper's table leaves a choice (n frames, duration ``t_n = (n - 1) / fs``,
-i.e. the time of the last frame with ``t_1 = 0``):
+The paper's table, with the release's preparation (n frames at ``fs`` Hz; duration
+``t_n = n / fs``, the release's ``n_raw / rate``; ``eps = 1e-12`` as in the release):
 
-- ``*_std``: population standard deviation (ddof = 0); ``vel_p95``: linear-interpolated
-  95th percentile (``numpy.percentile``).
-- ``vsign``: number of sign changes of ``v_j`` between consecutive frames, zeros skipped (a
-  ``+, 0, -`` run counts once), divided by ``t_n``: reversals per second. Velocities within
-  1e-9 rad/s of 0 count as 0: that is rounding noise of the differences, not motion.
-- Power spectra: one-sided ``|rfft(x)|^2`` of the n samples, no window, no detrending, no
-  padding, with the bins other than DC and Nyquist doubled so the total equals the signal's
-  energy (Parseval). Bin k is at ``k fs / n`` Hz; ``N_freq = n // 2 + 1`` bins.
-- Band fractions: power in low [0, 0.5) Hz, mid [0.5, 2) Hz and high [2, fs/2] Hz (the high
-  band is closed at Nyquist, 7.5 Hz at F = 15, so the three fractions sum to 1), over the total.
-  The DC bin belongs to the low band. A signal with zero power gets 0 in every band.
-- ``S(nu)``: the speed's one-sided power spectrum divided by its sum. ``spec_centroid`` and
-  ``spec_bandwidth`` in Hz; ``spec_entropy`` = ``-sum S log S / log N_freq`` in [0, 1]
-  (0 log 0 = 0). Zero power gives 0 for all three.
-- ``straightness`` = ``|q_n - q_1| / path length``, 1.0 for a path of zero length.
-- ``frac_moving``: fraction of frames with speed > 0.02 rad/s (strictly).
-- ``submov_per_sec``: peaks of the speed found by ``scipy.signal.find_peaks`` with prominence
-  >= 0.05 max v (interior local maxima only; none when v == 0), divided by ``t_n``.
-- ``sparc`` and ``ldlj``: `sparc` and `ldlj` below applied to the speed, SPARC's 10 Hz cut-off
-  limited to ``fs / 2``. LDLJ follows the authors' code (which reproduces their published
-  reference value): duration ``n / fs`` rather than the table's ``t_n``, and ``v''`` by the
-  three-point second difference; the dimensionless jerk is floored at 1e-6 (LDLJ <= 13.8) so
-  constant-speed and motionless crops stay finite. A motionless crop has SPARC 0.
-- Every descriptor is finite for any finite input of at least 3 frames.
+=====================  ==============================================================
+descriptor             computation
+=====================  ==============================================================
+derivatives            v, a, j = D q, D^2 q, D^3 q with D = ``numpy.gradient(x, 1/fs)``
+                       (second-order central differences inside, **first-order**
+                       one-sided at the two ends: numpy's default ``edge_order=1``).
+                       The encoder's inputs use ``edge_order=2``
+                       (`datafarm.trajectory.features`); the descriptors are targets only.
+vel_* / acc_* / jerk_* mean, population std (ddof 0), max and linear-interpolated 95th
+                       percentile of ``|v_j|``, ``|a_j|``, ``|j_j|``
+rom                    ``max q_j - min q_j``
+vsign                  changes of ``sign(v_j)`` between consecutive frames, a zero velocity
+                       counted as positive, divided by ``t_n + eps``
+bandfrac_* (per joint  x = v_j minus its mean, times a Hann window (``numpy.hanning(n)``);
+and of the speed)      P = ``|rfft(x)|^2`` (no one-sided doubling), the DC bin set to 0;
+                       share of P in [0, 0.5), [0.5, 2), [2, 7.5) Hz over P's total. The
+                       total includes the Nyquist bin (7.5 Hz at even n), which no band
+                       holds, so the three shares can sum to slightly less than 1.
+                       Fewer than 8 frames, ``x`` within 1e-8 of 0, or a total below eps:
+                       0 in every band (release: NaN).
+path_len_per_s         sum of ``|q_{i+1} - q_i|`` over ``t_n + eps``
+straightness           ``|q_n - q_1| / (path length + eps)``, so 0 for a motionless crop
+speed_*                ``v(t) = |v(t)|_2``: mean, population std, max
+frac_moving            share of frames with speed > 0.02 rad/s (strictly)
+sparc                  speed zero-padded to ``2^(ceil(log2 n) + 4)``; FFT magnitude over
+                       (max + eps), kept up to ``min(10 Hz, fs / 2)``, then from the first
+                       to the last bin with amplitude >= 0.05; minus the arc length with
+                       frequency normalised by the kept span (Balasubramanian et al. 2015).
+                       Fewer than 4 frames, a constant speed (``numpy.allclose(v, v[0])``)
+                       or fewer than 2 kept bins: 0 (release: NaN)
+ldlj                   ``-log((n / fs)^3 / v_peak^2 * sum(v''^2) / fs)`` with
+                       ``v'' = gradient(gradient(v))`` (edge_order 1, as the release), the
+                       dimensionless jerk floored at 1e-6 so constant and motionless crops
+                       stay finite (13.8; release: NaN below 1e-12 or for v_peak < eps)
+submov_per_sec         peaks of the speed (``scipy.signal.find_peaks``, prominence >=
+                       0.05 (max v + eps)) over ``t_n + eps``
+spec_centroid,         S = ``|rfft(v - mean v)|^2`` (no window), DC bin set to 0, over its
+spec_bandwidth,        sum; centroid and bandwidth in Hz; entropy ``-sum S log S / log K``
+spec_entropy           with K = n // 2 + 1 bins (0 log 0 = 0). Fewer than 4 frames, a
+                       centred speed within 1e-8 of 0 or a total below eps: 0 for all three
+                       (release: NaN)
+=====================  ==============================================================
+
+The spectral preparation is what separates teleoperation from planner motion (the release's
+comment calls it "the main axis"): with the mean removed and the DC dropped, a one-signed reach
+no longer puts nearly all its power in the low band whatever its style.
+
+Every descriptor is finite for any finite input of at least 3 frames.
 """
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import numpy as np
 from scipy.signal import find_peaks
 
 from datafarm.errors import InputError
-from datafarm.trajectory.features import F_HZ, gradient_np
+from datafarm.trajectory.features import F_HZ
 
 NUM_JOINTS = 7
 MIN_FRAMES = 3
 MOVING_SPEED = 0.02  # rad/s, frac_moving threshold (paper)
-VSIGN_ZERO = 1e-9  # rad/s, |v| at or below this has no sign
 SUBMOV_PROMINENCE = 0.05  # fraction of max speed (paper)
-BAND_EDGES_HZ = (0.5, 2.0)  # low | mid | high boundaries (paper)
+# Low, mid and high bands in Hz (paper; the release's BANDS_HZ), fixed whatever fs is.
+BANDS_HZ: tuple[tuple[float, float], ...] = ((0.0, 0.5), (0.5, 2.0), (2.0, 7.5))
+EPS = 1e-12  # the release's _EPS: guards the divisions by durations, lengths and totals
+# numpy.allclose(x, 0)'s tolerance, with which the release calls a centred signal empty.
+ZERO_ATOL = 1e-8
+MIN_BAND_FRAMES = 8  # the release's band fractions need 8 frames, its speed spectrum and SPARC 4
+MIN_SPECTRUM_FRAMES = 4
 # Floor of the dimensionless jerk: a constant-speed profile has zero jerk and would give
 # LDLJ = +inf; the floor caps LDLJ at -log(1e-6) = 13.8 (real movements lie far below, ~ -5..-30).
 DJ_FLOOR = 1e-6
@@ -131,6 +161,8 @@ assert sorted(sum(DESCRIPTOR_GROUPS.values(), ())) == sorted(DESCRIPTOR_NAMES)
 def _sparc_rows(v: np.ndarray, fs: float, padlevel: int, fc: float, amp_th: float) -> np.ndarray:
     """SPARC of each row of v (n, L) -> (n,); see `sparc`."""
     n, L = v.shape
+    if L < MIN_SPECTRUM_FRAMES:
+        return np.zeros(n)
     nfft = 1 << (math.ceil(math.log2(L)) + padlevel)
     kc = math.floor(min(fc, fs / 2) * nfft / fs + 1e-9)  # last bin at or below the cut-off
     out = np.empty(n)
@@ -138,17 +170,19 @@ def _sparc_rows(v: np.ndarray, fs: float, padlevel: int, fc: float, amp_th: floa
     for s in range(0, n, chunk):
         mag = np.abs(np.fft.rfft(v[s : s + chunk], nfft, axis=1))  # (c, nfft // 2 + 1)
         peak = mag.max(axis=1, keepdims=True)  # (c, 1)
-        mag = mag[:, : kc + 1] / np.where(peak > 0, peak, 1.0)  # (c, kc + 1)
+        mag = mag[:, : kc + 1] / (peak + EPS)  # (c, kc + 1)
         above = mag >= amp_th
         first = np.argmax(above, axis=1)  # (c,)
         last = kc - np.argmax(above[:, ::-1], axis=1)
-        span = np.maximum(last - first, 1)[:, None]  # bins; frequency normalised by the span
+        span = np.maximum(last - first, 1)[:, None] * (fs / nfft)  # Hz; frequency normalised by it
         seg = np.arange(kc)[None, :]
         inside = (seg >= first[:, None]) & (seg < last[:, None])  # (c, kc)
-        arc = np.sqrt((1.0 / span) ** 2 + np.diff(mag, axis=1) ** 2)
+        arc = np.sqrt(((fs / nfft) / (span + EPS)) ** 2 + np.diff(mag, axis=1) ** 2)
         inside &= above.any(axis=1, keepdims=True)  # a zero profile has no spectrum to measure
         out[s : s + len(mag)] = -(arc * inside).sum(axis=1)
-    return out
+    # numpy.allclose(v, v[0]): the release gives a constant speed no SPARC (NaN); we give 0.
+    constant = (np.abs(v - v[:, :1]) <= ZERO_ATOL + 1e-5 * np.abs(v[:, :1])).all(axis=1)
+    return np.where(constant, 0.0, out)
 
 
 def sparc(speed: np.ndarray, fs: float, padlevel: int = 4, fc: float = 10.0, amp_th: float = 0.05) -> float:
@@ -157,8 +191,8 @@ def sparc(speed: np.ndarray, fs: float, padlevel: int = 4, fc: float = 10.0, amp
     The profile (L,) is zero-padded to ``2^(ceil(log2 L) + padlevel)`` samples; the magnitude
     of its FFT is normalised by its maximum and kept up to ``min(fc, fs / 2)`` Hz, then from the
     first to the last frequency whose amplitude is >= ``amp_th``. SPARC is minus the arc length
-    of that curve with frequency normalised by the kept frequency span. A zero profile, or one
-    whose kept spectrum is a single bin, gives 0.
+    of that curve with frequency normalised by the kept frequency span. A profile of fewer than
+    4 samples, a constant one, or one whose kept spectrum is a single bin gives 0.
     """
     v = _as_profile(speed, "speed", 2)
     _check_fs(fs)
@@ -172,20 +206,20 @@ def _ldlj_rows(v: np.ndarray, fs: float) -> np.ndarray:
     dt = 1.0 / fs
     duration = v.shape[1] * dt
     v_peak = np.abs(v).max(axis=1)  # (n,)
-    jerk = np.diff(v, 2, axis=1) / dt**2  # (n, L - 2): second derivative of speed
+    jerk = np.gradient(np.gradient(v, dt, axis=1), dt, axis=1)  # (n, L): v'' as the release takes it
     integral = (jerk**2).sum(axis=1) * dt
-    with np.errstate(divide="ignore", invalid="ignore"):
-        dj = np.where(v_peak > 0, duration**3 / np.where(v_peak > 0, v_peak, 1.0) ** 2 * integral, 0.0)
+    moving = v_peak >= EPS
+    dj = np.where(moving, duration**3 / np.where(moving, v_peak, 1.0) ** 2 * integral, 0.0)
     return -np.log(np.maximum(dj, DJ_FLOOR))
 
 
 def ldlj(speed: np.ndarray, fs: float) -> float:
     """Log dimensionless jerk of a speed profile (Balasubramanian et al. 2015); higher is smoother.
 
-    ``-log((T^3 / v_peak^2) * sum(v''^2) dt)`` with ``T = L / fs`` (the authors' convention),
-    ``v''`` the second difference ``(v[i+1] - 2 v[i] + v[i-1]) / dt^2`` (the central second
-    derivative, as in the authors' code), and the dimensionless jerk floored at 1e-6 so that a
-    constant or zero speed gives a finite value (13.8).
+    ``-log((T^3 / v_peak^2) * sum(v''^2) dt)`` with ``T = L / fs`` and ``v''`` numpy's
+    gradient applied twice (central inside, first order at the ends), both as in the DATAFARM
+    release's ``ldlj_speed``; the dimensionless jerk is floored at 1e-6 so that a constant or
+    zero speed gives a finite value (13.8).
     """
     v = _as_profile(speed, "speed", 3)
     _check_fs(fs)
@@ -204,62 +238,67 @@ def _as_profile(x: np.ndarray, name: str, min_len: int) -> np.ndarray:
 # --------------------------------------------------------------------------- spectra
 
 
-def _power_one_sided(x: np.ndarray) -> np.ndarray:
-    """One-sided power spectrum along axis 1 of x (n, L, ...) -> (n, L // 2 + 1, ...)."""
+def _centred_spectrum(x: np.ndarray, window: bool) -> np.ndarray:
+    """Power |rfft|^2 along axis 1 of x (n, L, ...) minus its mean -> (n, L // 2 + 1, ...), DC 0.
+
+    With ``window`` the centred signal is multiplied by ``numpy.hanning(L)`` first (the
+    release's band fractions); the speed spectrum's shape is taken without one.
+    """
     L = x.shape[1]
-    P = np.abs(np.fft.rfft(x, axis=1)) ** 2
-    weight = np.full(P.shape[1], 2.0)
-    weight[0] = 1.0
-    if L % 2 == 0:
-        weight[-1] = 1.0  # the Nyquist bin has no mirror image
-    return P * weight.reshape((1, -1) + (1,) * (x.ndim - 2))
+    centred = x - x.mean(axis=1, keepdims=True)
+    if window:
+        centred = centred * np.hanning(L).reshape((1, -1) + (1,) * (x.ndim - 2))
+    P = np.abs(np.fft.rfft(centred, axis=1)) ** 2
+    P[:, 0] = 0.0  # the DC bin is dropped from the bands and from the total
+    return P
 
 
-def _band_fractions(P: np.ndarray, L: int, fs: float) -> np.ndarray:
-    """Shares of power (n, K, ...) in the low, mid and high bands -> (n, 3, ...)."""
-    freqs = np.arange(P.shape[1]) * fs / L
-    edges = (-1.0, *BAND_EDGES_HZ, np.inf)
+def _has_spectrum(x: np.ndarray, P: np.ndarray, min_frames: int) -> np.ndarray:
+    """Rows of x (n, L, ...) whose centred power P has something to share out -> (n, ...) bool."""
+    centred = x - x.mean(axis=1, keepdims=True)
+    nonzero = (np.abs(centred) > ZERO_ATOL).any(axis=1)
+    return nonzero & (P.sum(axis=1) >= EPS) & (x.shape[1] >= min_frames)
+
+
+def _band_fractions(x: np.ndarray, fs: float) -> np.ndarray:
+    """Shares of x's (n, L, ...) Hann-windowed AC power in the low, mid, high bands -> (n, 3, ...)."""
+    P = _centred_spectrum(x, window=True)
+    freqs = np.fft.rfftfreq(x.shape[1], 1.0 / fs).reshape((1, -1) + (1,) * (x.ndim - 2))
     total = P.sum(axis=1)
-    safe = np.where(total > 0, total, 1.0)
-    shares = []
-    for lo, hi in itertools.pairwise(edges):
-        band = ((freqs >= lo) & (freqs < hi)).reshape((1, -1) + (1,) * (P.ndim - 2))
-        shares.append(np.where(total > 0, (P * band).sum(axis=1) / safe, 0.0))
+    ok = _has_spectrum(x, P, MIN_BAND_FRAMES)
+    safe = np.where(ok, total, 1.0)
+    shares = [
+        np.where(ok, (P * ((freqs >= lo) & (freqs < hi))).sum(axis=1) / safe, 0.0) for lo, hi in BANDS_HZ
+    ]
     return np.stack(shares, axis=1)
 
 
 def _spectral_shape(speed: np.ndarray, fs: float) -> np.ndarray:
     """Centroid, bandwidth, entropy and 3 band fractions of the speed spectrum (n, L) -> (n, 6)."""
-    L = speed.shape[1]
-    P = _power_one_sided(speed)  # (n, K)
+    P = _centred_spectrum(speed, window=False)  # (n, K)
+    ok = _has_spectrum(speed, P, MIN_SPECTRUM_FRAMES)
     total = P.sum(axis=1, keepdims=True)
-    S = P / np.where(total > 0, total, 1.0)  # zero rows stay zero
-    nu = np.arange(P.shape[1]) * fs / L
+    S = np.where(ok[:, None], P / np.where(ok[:, None], total, 1.0), 0.0)  # rows without power stay 0
+    nu = np.fft.rfftfreq(speed.shape[1], 1.0 / fs)
     centroid = (S * nu).sum(axis=1)
     bandwidth = np.sqrt((S * (nu - centroid[:, None]) ** 2).sum(axis=1))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        plogp = np.where(S > 0, S * np.log(np.where(S > 0, S, 1.0)), 0.0)
+    plogp = np.where(S > 0, S * np.log(np.where(S > 0, S, 1.0)), 0.0)
     entropy = -plogp.sum(axis=1) / math.log(P.shape[1])
-    return np.column_stack([centroid, bandwidth, entropy, _band_fractions(P, L, fs)])
+    return np.column_stack([centroid, bandwidth, entropy, _band_fractions(speed, fs)])
 
 
 # --------------------------------------------------------------------------- per joint
 
 
 def _sign_changes(v: np.ndarray) -> np.ndarray:
-    """Sign changes along axis 1 of v (n, L, 7), (near-)zeros skipped -> (n, 7)."""
-    s = np.where(np.abs(v) > VSIGN_ZERO, np.sign(v), 0.0)
-    L = v.shape[1]
-    # Carry the last nonzero sign forward over zeros (leading zeros stay 0).
-    idx = np.where(s != 0, np.arange(L)[None, :, None], -1)
-    idx = np.maximum.accumulate(idx, axis=1)
-    carried = np.where(idx >= 0, np.take_along_axis(s, np.maximum(idx, 0), axis=1), 0.0)
-    return (carried[:, 1:] * carried[:, :-1] < 0).sum(axis=1)
+    """Sign changes along axis 1 of v (n, L, 7), a zero counted as positive -> (n, 7)."""
+    s = np.where(v < 0, -1.0, 1.0)
+    return (s[:, 1:] != s[:, :-1]).sum(axis=1)
 
 
 def _per_joint(q: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray, fs: float) -> np.ndarray:
     """The 14 per-joint descriptors of q, v, a, j (n, L, 7) -> (n, 14, 7)."""
-    t_n = (q.shape[1] - 1) / fs
+    t_n = q.shape[1] / fs
     av, aa, aj = np.abs(v), np.abs(a), np.abs(j)
     rows = [
         av.mean(axis=1),
@@ -272,9 +311,9 @@ def _per_joint(q: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray, fs: f
         aj.mean(axis=1),
         aj.max(axis=1),
         q.max(axis=1) - q.min(axis=1),
-        _sign_changes(v) / t_n,
+        _sign_changes(v) / (t_n + EPS),
     ]
-    bands = _band_fractions(_power_one_sided(v), q.shape[1], fs)  # (n, 3, 7)
+    bands = _band_fractions(v, fs)  # (n, 3, 7)
     return np.concatenate([np.stack(rows, axis=1), bands], axis=1)
 
 
@@ -283,11 +322,10 @@ def _per_joint(q: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray, fs: f
 
 def _path_geometry(q: np.ndarray, fs: float) -> np.ndarray:
     """Path length per second and straightness of q (n, L, 7) -> (n, 2)."""
-    t_n = (q.shape[1] - 1) / fs
+    t_n = q.shape[1] / fs
     length = np.linalg.norm(np.diff(q, axis=1), axis=2).sum(axis=1)  # (n,)
     chord = np.linalg.norm(q[:, -1] - q[:, 0], axis=1)
-    straight = np.where(length > 0, chord / np.where(length > 0, length, 1.0), 1.0)
-    return np.column_stack([length / t_n, straight])
+    return np.column_stack([length / (t_n + EPS), chord / (length + EPS)])
 
 
 def _submovements_per_s(speed: np.ndarray, fs: float) -> np.ndarray:
@@ -295,13 +333,11 @@ def _submovements_per_s(speed: np.ndarray, fs: float) -> np.ndarray:
 
     A per-row loop: scipy's prominence search is compiled and cheap next to the FFTs.
     """
-    t_n = (speed.shape[1] - 1) / fs
+    t_n = speed.shape[1] / fs
     counts = np.zeros(speed.shape[0])
     for i, row in enumerate(speed):
-        peak = row.max()
-        if peak > 0:
-            counts[i] = len(find_peaks(row, prominence=SUBMOV_PROMINENCE * peak)[0])
-    return counts / t_n
+        counts[i] = len(find_peaks(row, prominence=SUBMOV_PROMINENCE * (row.max() + EPS))[0])
+    return counts / (t_n + EPS)
 
 
 def _whole(q: np.ndarray, v: np.ndarray, fs: float) -> np.ndarray:
@@ -318,9 +354,10 @@ def _whole(q: np.ndarray, v: np.ndarray, fs: float) -> np.ndarray:
 
 def _descriptors_dense(q: np.ndarray, fs: float) -> np.ndarray:
     """All 113 descriptors of n equal-length sequences q (n, L, 7) -> (n, 113)."""
-    v = gradient_np(q, fs)  # (n, L, 7)
-    a = gradient_np(v, fs)
-    j = gradient_np(a, fs)
+    h = 1.0 / fs
+    v = np.gradient(q, h, axis=1)  # (n, L, 7); numpy's default edge_order=1, as the release
+    a = np.gradient(v, h, axis=1)
+    j = np.gradient(a, h, axis=1)
     per_joint = _per_joint(q, v, a, j, fs).reshape(q.shape[0], -1)  # name-major (n, 98)
     return np.concatenate([per_joint, _whole(q, v, fs)], axis=1)
 
