@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pytest
 from PIL import Image
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from datafarm.errors import DataError, InputError
 from datafarm.export.lerobot import DatasetSpec, LeRobotWriter
@@ -151,6 +151,35 @@ def test_events_endpoints_boundary_speeds_and_strokes_of_a_hand_made_episode() -
     assert m.strokes(len(q), events, min_frames=19).tolist() == [[14, 39]]
     assert m.boundary_speeds(q, m.event_frames(np.zeros(60)), FS).shape == (0,)
     assert m.strokes(60, np.zeros((0, 2)), 3).tolist() == [[0, 59]]
+
+
+def test_stroke_durations_of_a_hand_made_episode() -> None:
+    q, g = _hand_episode()
+    durations = m.stroke_durations(len(q), m.event_frames(g), FS, min_frames=3)
+    assert durations == pytest.approx([9 / FS, 25 / FS, 17 / FS])
+
+
+def test_roc_auc_is_the_probability_that_a_source_sample_scores_higher() -> None:
+    rng = np.random.default_rng(0)
+    ref = rng.normal(size=4000)
+    assert m.roc_auc(ref, ref + 100.0) == 1.0 and m.roc_auc(ref, ref - 100.0) == 0.0
+    assert m.roc_auc(np.ones(5), np.ones(7)) == 0.5  # all ties count half
+    assert m.roc_auc(np.array([0.0, 1.0]), np.array([1.0])) == 0.75  # one win, one tie
+    # Two unit Gaussians d apart: AUC = Phi(d / sqrt(2)).
+    d = 1.0
+    auc = m.roc_auc(ref, rng.normal(size=4000) + d)
+    assert auc == pytest.approx(norm.cdf(d / np.sqrt(2)), abs=0.015)
+    assert np.isnan(m.roc_auc(np.zeros(0), ref))
+
+
+def test_within_reference_range_reads_the_reference_percentiles() -> None:
+    ref = np.arange(101.0)  # 5th and 95th percentiles 5 and 95
+    inside = m.within_reference_range(ref, np.array([40.0, 50.0, 60.0]))
+    assert inside == {"median": 50.0, "ref_lo": 5.0, "ref_hi": 95.0, "inside": True}
+    above = m.within_reference_range(ref, np.array([96.0, 200.0]))
+    assert above["inside"] is False and above["median"] > above["ref_hi"]
+    with pytest.raises(InputError, match="reference"):
+        m.within_reference_range(np.zeros(0), ref)
 
 
 def test_a_gripper_that_stops_below_half_still_makes_events() -> None:
@@ -407,6 +436,19 @@ def test_lines_score_apart_from_teleoperation(report: dict[str, Any], inputs: di
     assert (
         lines["descriptors"]["straightness"]["median"] > 0.95 > tele["descriptors"]["straightness"]["median"]
     )
+    # Separation from the reference's held-out segments: the lines stand apart, the teleoperation
+    # (other episodes of the same corpus) does not; the calibration holds on the held-out ones.
+    assert lines["c_traj_auc"] > 0.9 and abs(tele["c_traj_auc"] - 0.5) < 0.2, figures
+    assert src[REFERENCE]["c_traj_auc"] is None
+    sanity = report["metrics"]["sanity"]
+    assert sanity["heldout_which"] == "held-out" and sanity["heldout_episodes"] > 0
+    assert sanity["heldout_c_traj_under_p99_share"] > 0.9
+    # Constant-speed lines accelerate only at their corners: their acceleration and jerk medians
+    # lie below the teleoperation's range, which the teleoperation itself fills.
+    aj_lines, aj_tele = lines["acceleration_jerk"], tele["acceleration_jerk"]
+    assert aj_lines["total"] == aj_tele["total"] == 35
+    assert aj_tele["inside"] >= 30 and aj_lines["inside"] < aj_tele["inside"], (aj_lines, aj_tele)
+    assert lines["stroke_duration"]["n"] == lines["counts"]["strokes"]
 
 
 def test_generation_outcomes_per_task_come_from_the_logs(report: dict[str, Any]) -> None:
@@ -446,6 +488,7 @@ def test_histograms_and_counts_in_the_metrics_agree(report: dict[str, Any], inpu
         assert sum(h["c_traj"]["counts"][name]) == c["segments"] == src["c_traj"]["n"]
         assert sum(h["endpoint_c_conf"]["counts"][name]) == c["events"] == src["endpoint_c_conf"]["n"]
         assert sum(h["boundary_speed"]["counts"][name]) == 2 * c["events"] == src["boundary_speed"]["n"]
+        assert sum(h["stroke_duration"]["counts"][name]) == c["strokes"] == src["stroke_duration"]["n"]
         for d in SMALL.descriptors:
             assert sum(h["descriptors"][d]["counts"][name]) == c["segments"]
         assert c["config_samples"] == min(c["moving_frames"], MAX_FRAMES)

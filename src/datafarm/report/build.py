@@ -73,7 +73,7 @@ from datafarm.report.figures import (
     speed_figure,
 )
 from datafarm.report.markdown import fmt, render_markdown
-from datafarm.trajectory.descriptors import DESCRIPTOR_NAMES
+from datafarm.trajectory.descriptors import DESCRIPTOR_GROUPS, DESCRIPTOR_NAMES
 
 REFERENCE = "reference"
 DEFAULT_MAX_FRAMES = 20_000
@@ -85,6 +85,9 @@ DEFAULT_DESCRIPTORS = (
     "spec_centroid",
     "frac_moving",
 )
+# The descriptors whose medians are held against the reference's 5-95 % range: an alignment that
+# buys its c_traj with speed jitter shows here (issue 21).
+ACCEL_JERK = DESCRIPTOR_GROUPS["acceleration_jerk"]
 METRICS_FILE = "metrics.json"
 REPORT_FILE = "report.md"
 # file -> (section title, caption)
@@ -104,6 +107,7 @@ FIGURES = {
     ),
     "speeds.png": ("Speeds", "stroke speed profiles and boundary speeds with the model's v_grip"),
     "descriptors.png": ("Motion descriptors", "descriptors of the segments"),
+    "stroke_durations.png": ("Stroke durations", "durations of the strokes between gripper events"),
 }
 HEADLINE = (
     "config_inside_share",
@@ -111,6 +115,7 @@ HEADLINE = (
     "endpoint_above_p99_share",
     "c_traj_median",
     "c_traj_above_p99_share",
+    "c_traj_auc",
     "boundary_speed_median",
     "success_rate",
     "progress",
@@ -131,6 +136,15 @@ DEFINITIONS = {
     "run of gripper motion, steps > 0.01 per frame, total change >= 0.05) with c_conf above the model's p99",
     "c_traj_median": "median c_traj (squared Mahalanobis distance of E_phi to N(mu, Sigma)) of the segments",
     "c_traj_above_p99_share": "share of the segments with c_traj above the model's c_traj p99",
+    "c_traj_auc": "ROC AUC of c_traj between the reference's held-out segments (the segments of the "
+    "episodes the model's provenance lists as held out; all reference segments when none of them is in "
+    "the reference read) and the source's segments: the probability that a source segment costs more "
+    "than a reference one, ties half (Mann-Whitney U / (n_source n_reference)); 0.5 no separation, "
+    "1 complete",
+    "stroke_duration": "seconds from the first to the last frame of each stroke between gripper events",
+    "acceleration_jerk": "for each of the 35 acceleration and jerk descriptors (acc_mean, acc_std, acc_max, "
+    "jerk_mean, jerk_max of joints 1-7) of the segments: the source's median against the reference "
+    "segments' 5-95 % range; a median above the 95th percentile means speed jitter",
     "boundary_speed_median": "median joint speed ||dq/dt||_2 (rad/s) at the last frame before and the first "
     "frame after each gripper event (the frames whose mean is the model's v_grip)",
     "success_rate": "successful attempts / attempts in meta/generate_log.jsonl",
@@ -256,6 +270,7 @@ class Source:
     gripper: list[np.ndarray]
     read: dict[str, Any]
     meta: dict[str, Any] = field(default_factory=dict)
+    episode_ids: tuple[str, ...] = ()  # each episode's source id (e.g. "synthetic:ep000002")
 
 
 def _read_json(path: Path) -> Any:
@@ -322,11 +337,12 @@ def read_meta(root: Path) -> dict[str, Any]:
 def load_source(name: str, root: Path, max_episodes: int | None) -> Source:
     """Read, validate (invalid episodes skipped and counted) and resample a dataset to 15 Hz."""
     stream = read_episodes(root, skip_invalid=True, max_episodes=max_episodes)
-    qs, grips = [], []
+    qs, grips, ids = [], [], []
     for ep in stream:
         ep15 = resample(ep, m.F_HZ)
         qs.append(np.array(ep15.joint_position))
         grips.append(np.array(ep15.gripper_position))
+        ids.append(ep.source)
     report = stream.report
     if not qs:
         raise DataError(f"{root}: no usable episodes for source {name!r} ({report.summary()})")
@@ -338,7 +354,7 @@ def load_source(name: str, root: Path, max_episodes: int | None) -> Source:
         "skipped": dict(report.counts),
         "summary": report.summary(),
     }
-    return Source(name, root, qs, grips, read, read_meta(root) if name != REFERENCE else {})
+    return Source(name, root, qs, grips, read, read_meta(root) if name != REFERENCE else {}, tuple(ids))
 
 
 # ---------------------------------------------------------------- measuring one source
@@ -347,9 +363,10 @@ def load_source(name: str, root: Path, max_episodes: int | None) -> Source:
 @dataclass(frozen=True)
 class Measured:
     """A source's samples: moving-frame configurations (N, 7) and the episode of each (N,),
-    segment embeddings (K, d) and the episode of each (K,), their c_traj (K,) and descriptors
-    (K, n_desc), endpoint configurations (E, 7) and their c_conf (E,), boundary speeds (2 E,)
-    and stroke speed profiles (S, PROFILE_POINTS)."""
+    segment embeddings (K, d) and the episode of each (K,), their c_traj (K,), descriptors
+    (K, n_desc) and acceleration/jerk descriptors (K, 35), endpoint configurations (E, 7) and
+    their c_conf (E,), boundary speeds (2 E,), stroke speed profiles (S, PROFILE_POINTS) and
+    stroke durations (S,) s."""
 
     configs: np.ndarray
     config_episodes: np.ndarray
@@ -362,6 +379,8 @@ class Measured:
     boundary: np.ndarray
     profiles: np.ndarray
     counts: dict[str, int]
+    accel_jerk: np.ndarray
+    stroke_seconds: np.ndarray
 
 
 def source_rng(seed: int, name: str) -> np.random.Generator:
@@ -388,17 +407,28 @@ def _segments(src: Source, cfg: ReportConfig, rng: np.random.Generator) -> np.nd
     return windows[m.subsample(len(windows), cfg.max_segments, rng)]  # (K, 3)
 
 
-def _event_samples(src: Source, cfg: ReportConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
-    """Endpoints (E, 7), boundary speeds (2 E,), stroke profiles (S, P) and the event count E."""
+def _event_samples(
+    src: Source, cfg: ReportConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
+    """Endpoints (E, 7), boundary speeds (2 E,), stroke profiles (S, P), stroke durations (S,)
+    and the event count E."""
     ends, speeds, profiles = [np.zeros((0, 7))], [np.zeros(0)], [np.zeros((0, m.PROFILE_POINTS))]
+    durations = [np.zeros(0)]
     for q, g in zip(src.q, src.gripper, strict=True):
         events = m.event_frames(g)
         ends.append(m.endpoint_configs(q, events))
         speeds.append(m.boundary_speeds(q, events, m.F_HZ))
         for stroke in m.strokes(len(q), events, cfg.min_stroke_frames):
             profiles.append(m.speed_profile(q, stroke, m.F_HZ)[None])
+        durations.append(m.stroke_durations(len(q), events, m.F_HZ, cfg.min_stroke_frames))
     endpoints = np.concatenate(ends)
-    return endpoints, np.concatenate(speeds), np.concatenate(profiles), len(endpoints)
+    return (
+        endpoints,
+        np.concatenate(speeds),
+        np.concatenate(profiles),
+        np.concatenate(durations),
+        len(endpoints),
+    )
 
 
 def measure_source(
@@ -410,8 +440,10 @@ def measure_source(
     windows = _segments(src, cfg, rng)
     z = m.embed_segments(model.cost, src.q, windows, cfg.batch_size)  # (K, d)
     desc_idx = [DESCRIPTOR_NAMES.index(d) for d in cfg.descriptors]
-    desc = window_descriptors(src.q, windows, m.F_HZ)[:, desc_idx]  # (K, n_desc)
-    endpoints, boundary, profiles, n_events = _event_samples(src, cfg)
+    all_desc = window_descriptors(src.q, windows, m.F_HZ)  # (K, 113)
+    desc = all_desc[:, desc_idx]  # (K, n_desc)
+    accel_jerk = all_desc[:, [DESCRIPTOR_NAMES.index(d) for d in ACCEL_JERK]]  # (K, 35)
+    endpoints, boundary, profiles, stroke_seconds, n_events = _event_samples(src, cfg)
     with torch.no_grad():
         c_end = model.c_conf(torch.from_numpy(endpoints)).numpy() if len(endpoints) else np.zeros(0)
     counts = {
@@ -423,8 +455,9 @@ def measure_source(
     }
     c_traj = m.mahalanobis_sq(model.cost, z)
     return Measured(
-        configs, config_episodes, z, windows[:, 0], c_traj, desc, endpoints, c_end, boundary, profiles, counts
-    )
+        configs, config_episodes, z, windows[:, 0], c_traj, desc, endpoints, c_end, boundary, profiles,
+        counts, accel_jerk, stroke_seconds,
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------- projections and contours
@@ -502,12 +535,36 @@ def _histograms(values: Mapping[str, np.ndarray], n_bins: int, scale: m.Scale = 
     return {"edges": edges.tolist(), "scale": scale, "counts": counts}
 
 
+@dataclass(frozen=True)
+class HeldOut:
+    """The reference segments a source's c_traj is compared with: c_traj (K,) and which they are
+    ("held-out": the episodes the model's provenance lists as held out; "all": none of those was
+    read, so every reference segment)."""
+
+    c_traj: np.ndarray
+    which: str
+    episodes: int
+
+
+def heldout_reference(ref: Source, meas: Measured, model: ReferenceModel) -> HeldOut:
+    """The c_traj of the reference's held-out segments (see `HeldOut`)."""
+    listed = set(model.provenance.get("heldout_sources") or ())
+    held = np.array([i for i, sid in enumerate(ref.episode_ids) if sid in listed], dtype=np.int64)
+    if len(held) == 0:
+        return HeldOut(meas.c_traj, "all", len(ref.q))
+    mask = np.isin(meas.segment_episodes, held)
+    if not mask.any():
+        return HeldOut(meas.c_traj, "all", len(ref.q))
+    return HeldOut(meas.c_traj[mask], "held-out", len(held))
+
+
 def _headline(
     name: str,
     meas: Measured,
     spaces: Mapping[str, SpaceResult],
     model: ReferenceModel,
     meta: Mapping[str, Any],
+    heldout: HeldOut,
 ) -> dict[str, float | None]:
     gen = meta.get("generation") or {}
     return {
@@ -516,6 +573,7 @@ def _headline(
         "endpoint_above_p99_share": m.share_above(meas.endpoint_c_conf, model.percentiles["c_conf"]["p99"]),
         "c_traj_median": m.summary(meas.c_traj)["median"],
         "c_traj_above_p99_share": m.share_above(meas.c_traj, model.percentiles["c_traj"]["p99"]),
+        "c_traj_auc": None if name == REFERENCE else m.roc_auc(heldout.c_traj, meas.c_traj),
         "boundary_speed_median": m.summary(meas.boundary)["median"],
         "success_rate": gen.get("success_rate"),
         "progress": gen.get("progress"),
@@ -523,16 +581,36 @@ def _headline(
     }
 
 
+def _accel_jerk(ref: Measured, meas: Measured) -> dict[str, Any]:
+    """Each acceleration/jerk descriptor's median against the reference's 5-95 % range, and the
+    number of them whose median lies inside."""
+    per = {
+        d: m.within_reference_range(ref.accel_jerk[:, i], meas.accel_jerk[:, i])
+        for i, d in enumerate(ACCEL_JERK)
+    }
+    above = sum(1 for v in per.values() if v["median"] > v["ref_hi"])
+    return {"descriptors": per, "inside": sum(bool(v["inside"]) for v in per.values()), "above": above,
+            "total": len(per)}  # fmt: skip
+
+
 def _source_metrics(
-    src: Source, meas: Measured, spaces: Mapping[str, SpaceResult], model: ReferenceModel, cfg: ReportConfig
+    src: Source,
+    meas: Measured,
+    spaces: Mapping[str, SpaceResult],
+    model: ReferenceModel,
+    cfg: ReportConfig,
+    ref: Measured,
+    heldout: HeldOut,
 ) -> dict[str, Any]:
-    out: dict[str, Any] = dict(_headline(src.name, meas, spaces, model, src.meta))
+    out: dict[str, Any] = dict(_headline(src.name, meas, spaces, model, src.meta, heldout))
     out["dataset"] = {**src.read, **{k: v for k, v in src.meta.items() if k != "generation"}}
     out["counts"] = meas.counts
     out["c_traj"] = m.summary(meas.c_traj)
     out["endpoint_c_conf"] = m.summary(meas.endpoint_c_conf)
     out["boundary_speed"] = m.summary(meas.boundary)
     out["speed_profile"] = _profile_stats(meas.profiles)
+    out["stroke_duration"] = m.summary(meas.stroke_seconds)
+    out["acceleration_jerk"] = _accel_jerk(ref, meas)
     out["descriptors"] = {d: m.summary(meas.descriptors[:, i]) for i, d in enumerate(cfg.descriptors)}
     out["contour_level_own"] = {k: s.own_levels[src.name] for k, s in spaces.items()}
     out["generation"] = src.meta.get("generation")
@@ -602,6 +680,12 @@ def _figures(folder: Path, metrics: dict[str, Any], spaces: Mapping[str, SpaceRe
     speed_figure(folder / "speeds.png", profiles, np.array(hb["edges"]), hb["counts"], REFERENCE, v_grip)
     panels = {d: (np.array(v["edges"]), v["counts"]) for d, v in h["descriptors"].items()}
     descriptor_figure(folder / "descriptors.png", panels, REFERENCE)
+    hs = h["stroke_duration"]
+    medians = {f"{k} median": s["stroke_duration"]["median"] for k, s in metrics["sources"].items()}
+    histogram_figure(
+        folder / "stroke_durations.png", "strokes between gripper events", "stroke duration (s)",
+        np.array(hs["edges"]), hs["counts"], REFERENCE, {k: v for k, v in medians.items() if np.isfinite(v)},
+    )  # fmt: skip
 
 
 # ---------------------------------------------------------------- the build
@@ -663,13 +747,16 @@ def _assemble(
     max_frames: int | None,
     seed: int,
 ) -> dict[str, Any]:
-    per = {n: _source_metrics(sources[n], measured[n], spaces, model, cfg) for n in sources}
+    ref = measured[REFERENCE]
+    heldout = heldout_reference(sources[REFERENCE], ref, model)
+    per = {n: _source_metrics(sources[n], measured[n], spaces, model, cfg, ref, heldout) for n in sources}
     hist = {
         "c_traj": _histograms({n: v.c_traj for n, v in measured.items()}, cfg.n_bins, scale="log"),
         "endpoint_c_conf": _histograms(
             {n: v.endpoint_c_conf for n, v in measured.items()}, cfg.n_bins, scale="symlog"
         ),
         "boundary_speed": _histograms({n: v.boundary for n, v in measured.items()}, cfg.n_bins),
+        "stroke_duration": _histograms({n: v.stroke_seconds for n, v in measured.items()}, cfg.n_bins),
         "descriptors": {
             d: _histograms({n: v.descriptors[:, i] for n, v in measured.items()}, cfg.n_bins)
             for i, d in enumerate(cfg.descriptors)
@@ -685,7 +772,14 @@ def _assemble(
         "config": {**asdict(cfg), "max_frames": max_frames},
         "model": _model_metrics(model),
         "sources": per,
-        "sanity": {k: per[REFERENCE][f"{k}"] for k in ("config_inside_share", "embedding_inside_share")},
+        "sanity": {
+            **{k: per[REFERENCE][f"{k}"] for k in ("config_inside_share", "embedding_inside_share")},
+            "heldout_c_traj_under_p99_share": 1.0
+            - m.share_above(heldout.c_traj, model.percentiles["c_traj"]["p99"]),
+            "heldout_segments": len(heldout.c_traj),
+            "heldout_episodes": heldout.episodes,
+            "heldout_which": heldout.which,
+        },
         "tasks": _tasks(sources),
         "execution": {n: s.meta["execution"] for n, s in sources.items() if s.meta.get("execution")},
         "spaces": {k: _space_metrics(s, cfg) for k, s in spaces.items()},

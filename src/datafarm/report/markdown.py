@@ -152,6 +152,47 @@ def execution_table(metrics: dict[str, Any]) -> list[str]:
     return table(header, rows)
 
 
+def separation_lines(metrics: dict[str, Any]) -> list[str]:
+    """How well c_traj tells each source from the reference's held-out segments."""
+    sanity, p99 = metrics["sanity"], metrics["model"]["percentiles"]["c_traj"]["p99"]
+    which = "held-out" if sanity["heldout_which"] == "held-out" else "(none listed as held out: all)"
+    rows = [
+        [name, fmt(s["c_traj_auc"]), fmt(s["c_traj_above_p99_share"], True), fmt(s["c_traj_median"])]
+        for name, s in metrics["sources"].items()
+        if name != metrics["reference_name"]
+    ]
+    return [
+        f"Reference segments compared with: {sanity['heldout_segments']} segments of "
+        f"{sanity['heldout_episodes']} {which} episodes; "
+        f"{fmt(sanity['heldout_c_traj_under_p99_share'], True)} of them are under the model's "
+        f"c_traj p99 ({fmt(p99)}; calibration: about 99 %).",
+        "",
+        *table(["source", "c_traj AUC vs reference", "share above p99", "c_traj median"], rows),
+    ]
+
+
+def accel_jerk_table(metrics: dict[str, Any]) -> list[str]:
+    """Per descriptor name (joints pooled as counts): how many joints' medians lie inside the
+    reference's 5-95 % range and how many above it, per source."""
+    names = [n for n in metrics["sources"] if n != metrics["reference_name"]]
+    kinds = ("acc_mean", "acc_std", "acc_max", "jerk_mean", "jerk_max")
+    rows = []
+    for kind in kinds:
+        cells = []
+        for n in names:
+            per = metrics["sources"][n]["acceleration_jerk"]["descriptors"]
+            mine = [v for d, v in per.items() if d.startswith(kind + "_j")]
+            inside = sum(bool(v["inside"]) for v in mine)
+            above = sum(1 for v in mine if v["median"] is not None and v["median"] > v["ref_hi"])
+            cells.append(f"{inside} / {len(mine)} ({above} above)")
+        rows.append([kind, *cells])
+    summaries = [metrics["sources"][n]["acceleration_jerk"] for n in names]
+    totals = [f"{a['inside']} / {a['total']} ({a['above']} above)" for a in summaries]
+    return table(
+        ["descriptor: joints with median inside the reference's 5-95 %", *names], [*rows, ["all", *totals]]
+    )
+
+
 def descriptor_table(metrics: dict[str, Any]) -> list[str]:
     names = list(metrics["sources"])
     rows = [
@@ -209,6 +250,14 @@ def render_markdown(metrics: dict[str, Any]) -> str:
         ]
         if fname == "descriptors.png":
             lines += [*descriptor_table(metrics), ""]
+            lines += [
+                "Acceleration and jerk against the reference's range:",
+                "",
+                *accel_jerk_table(metrics),
+                "",
+            ]
+        if fname == "c_traj.png":
+            lines += ["Separation from the reference:", "", *separation_lines(metrics), ""]
     lines += ["## Definitions", ""] + [f"- **{k}**: {v}" for k, v in metrics["definitions"].items()]
     return "\n".join(lines) + "\n"
 

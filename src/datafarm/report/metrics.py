@@ -28,7 +28,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from scipy.stats import gaussian_kde
+from scipy.stats import gaussian_kde, mannwhitneyu
 
 from datafarm.errors import InputError
 from datafarm.reference.fit import gripper_events
@@ -229,6 +229,39 @@ def share_above(x: np.ndarray, threshold: float) -> float:
     """Share of x strictly above threshold (NaN for an empty x)."""
     x = np.asarray(x, dtype=np.float64).reshape(-1)
     return float(np.mean(x > threshold)) if len(x) else float("nan")
+
+
+def roc_auc(reference: np.ndarray, source: np.ndarray) -> float:
+    """ROC AUC of a score that should be higher for `source` than for `reference` (each (n,)):
+    the probability that a random source sample scores above a random reference sample, ties
+    counting half. That is the Mann-Whitney U statistic over n_source n_reference
+    (`scipy.stats.mannwhitneyu`); 0.5 is no separation, 1.0 complete. NaN if either is empty."""
+    ref = np.asarray(reference, dtype=np.float64).reshape(-1)
+    src = np.asarray(source, dtype=np.float64).reshape(-1)
+    if len(ref) == 0 or len(src) == 0:
+        return float("nan")
+    u = mannwhitneyu(src, ref, alternative="two-sided").statistic
+    return float(u / (len(src) * len(ref)))
+
+
+def stroke_durations(n_frames: int, events: np.ndarray, fs: float = F_HZ, min_frames: int = 3) -> np.ndarray:
+    """Durations (S,) in seconds of the strokes (`strokes`) of an episode: (last - first) / fs."""
+    s = strokes(n_frames, events, min_frames)
+    return (s[:, 1] - s[:, 0]) / fs
+
+
+def within_reference_range(
+    reference: np.ndarray, source: np.ndarray, lo: float = 5.0, hi: float = 95.0
+) -> dict[str, float | bool]:
+    """Where the median of `source` (n,) lies against the reference's (m,) lo-hi percentile range:
+    {median, ref_lo, ref_hi, inside}; inside is False for an empty source."""
+    ref = np.asarray(reference, dtype=np.float64).reshape(-1)
+    src = np.asarray(source, dtype=np.float64).reshape(-1)
+    if len(ref) == 0:
+        raise InputError("within_reference_range: the reference has no samples")
+    r_lo, r_hi = np.percentile(ref, [lo, hi])
+    med = float(np.median(src)) if len(src) else math.nan
+    return {"median": med, "ref_lo": float(r_lo), "ref_hi": float(r_hi), "inside": bool(r_lo <= med <= r_hi)}
 
 
 def summary(x: np.ndarray) -> dict[str, float]:
