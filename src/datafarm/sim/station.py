@@ -13,7 +13,7 @@ table, z up, table top at z = 0). Added here:
   toward it, so the two fingers sit at the bottom of the image and the space between them in
   the middle.
 * Lights without shadows, and visual settings for fast CPU rendering (no shadow map, no
-  multisampling).
+  multisampling, the robot's visual meshes simplified: `datafarm.sim.visual_meshes`).
 * Contact solver settings for grasping (see `_grasp_friction`): an elliptic friction cone with
   impratio 10. The 2F-85 (pads, linkage, actuator) is left exactly as menagerie/gym-hil ship it.
 """
@@ -40,6 +40,7 @@ from datafarm.robot.model import (
 )
 from datafarm.robot.spheres import finger_sweep
 from datafarm.sim.objects import Quat, Vec3, add_object, get_kind
+from datafarm.sim.visual_meshes import use_simplified_meshes
 
 EXTERIOR_1 = "exterior_1_left"
 EXTERIOR_2 = "exterior_2_left"
@@ -198,10 +199,14 @@ def _grasp_friction(spec: mujoco.MjSpec) -> None:
     spec.option.impratio = IMPRATIO
 
 
-def station_spec(objects: Sequence[ObjectPlacement] = ()) -> mujoco.MjSpec:
+def station_spec(
+    objects: Sequence[ObjectPlacement] = (), *, simplified_visuals: bool = True
+) -> mujoco.MjSpec:
     """Editable spec of the station with `objects` added as free bodies.
 
-    Raises InputError on two objects with the same name.
+    simplified_visuals: the robot's visual geoms use simplified meshes
+    (`datafarm.sim.visual_meshes`; False: the meshes as shipped, for comparison). Raises
+    InputError on two objects with the same name.
     """
     names = [o.name for o in objects]
     dup = sorted({n for n in names if names.count(n) > 1})
@@ -209,6 +214,8 @@ def station_spec(objects: Sequence[ObjectPlacement] = ()) -> mujoco.MjSpec:
         raise InputError(f"duplicate object names in the scene: {dup}")
     spec = robot_spec()
     _fast_visual(spec)
+    if simplified_visuals:
+        use_simplified_meshes(spec)
     _add_lights(spec)
     _add_cameras(spec)
     _grasp_friction(spec)
