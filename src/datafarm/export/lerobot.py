@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import os
 import shutil
 from collections.abc import Mapping, Sequence
@@ -75,6 +76,11 @@ INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_in
 # lerobot's check_timestamps_sync tolerance: timestamps must sit on the 1/fps grid.
 TIMESTAMP_TOL_S = 1e-4
 STAT_KEYS = ("min", "max", "mean", "std", "count")
+# zlib level of the PNG frames. Measured on the station's 180 x 320 frames (`bench_render`,
+# 2 cores): level 6 (Pillow's default) 2.1-2.5 ms and 14.2 kB per image, level 2 1.2 ms and
+# 17.3 kB: half the encoding time of an episode's 3,600 images for 22 % more bytes (about 62
+# instead of 51 MB). Levels 1-3 are zlib's fast deflate; Z_RLE and Z_FILTERED gained nothing.
+PNG_COMPRESS_LEVEL = 2
 
 
 @dataclass(frozen=True)
@@ -189,17 +195,25 @@ def _sample_count(n: int) -> int:
 
 
 def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
-    """images: (T, H, W, 3) uint8 -> per-channel stats (3, 1, 1) in [0, 1] over sampled frames."""
+    """images: (T, H, W, 3) uint8 -> per-channel stats (3, 1, 1) in [0, 1] over sampled frames.
+
+    From each channel's histogram of the 256 levels: integer sums, exact in Python integers,
+    then min, max, mean and std, each rounded once (numpy's float64 sums over the frames agree
+    to ~1e-11 and take about 15x longer).
+    """
     idx = np.round(np.linspace(0, len(images) - 1, _sample_count(len(images)))).astype(int)
-    x = images[idx].astype(np.float64) / 255.0  # (N, H, W, 3)
-    axes = (0, 1, 2)
-    out = {
-        "min": x.min(axis=axes),
-        "max": x.max(axis=axes),
-        "mean": x.mean(axis=axes),
-        "std": x.std(axis=axes),
-    }
-    stats = {k: v.reshape(3, 1, 1) for k, v in out.items()}
+    x = images[idx]  # (N, H, W, 3) uint8
+    level = np.arange(256, dtype=np.int64)
+    out: dict[str, list[float]] = {"min": [], "max": [], "mean": [], "std": []}
+    for c in range(3):
+        hist = np.bincount(x[..., c].reshape(-1), minlength=256)  # (256,)
+        seen = np.flatnonzero(hist)
+        n, s1, s2 = int(hist.sum()), int(hist @ level), int(hist @ level**2)
+        out["min"].append(int(seen[0]) / 255)
+        out["max"].append(int(seen[-1]) / 255)
+        out["mean"].append(s1 / (255 * n))
+        out["std"].append(math.sqrt((n * s2 - s1 * s1) / (255 * n) ** 2))
+    stats = {k: np.array(v).reshape(3, 1, 1) for k, v in out.items()}
     stats["count"] = np.array([len(idx)], dtype=np.int64)
     return stats
 
@@ -298,14 +312,15 @@ def _check_timestamps(t: np.ndarray, fps: int, source: str) -> np.ndarray:
     return grid.astype(np.float32)
 
 
-def _png(img: np.ndarray) -> bytes:
+def encode_png(img: np.ndarray) -> bytes:
+    """One (H, W, 3) uint8 image as PNG bytes at PNG_COMPRESS_LEVEL (lossless at any level)."""
     sink = io.BytesIO()
-    Image.fromarray(img).save(sink, format="PNG", compress_level=6)
+    Image.fromarray(img).save(sink, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     return sink.getvalue()
 
 
 def _image_column(images: np.ndarray) -> pa.Array:
-    rows = [{"bytes": _png(img), "path": f"frame_{k:06d}.png"} for k, img in enumerate(images)]
+    rows = [{"bytes": encode_png(img), "path": f"frame_{k:06d}.png"} for k, img in enumerate(images)]
     return pa.array(rows, type=_IMAGE_STRUCT)
 
 
