@@ -11,10 +11,15 @@ reason ("no skeleton", "no placement", "no IK", "motion failure", "execution fai
 "rubric failure") and logged with its detail. The run stops at `n` successes or after
 `max_attempts` attempts (default 4 n). With `workers` > 1, attempts run in that many spawned
 processes (one core each), which plan, execute, score and encode (`prepare_episode`); this
-process commits their outcomes in seed order.
+process commits their outcomes in seed order. With one worker, a success's images are encoded
+in a background thread (`background_encoding`) while the next attempt plans and executes (PNG
+encoding and planning both run mostly outside the GIL), and it is committed when that attempt
+is done (or at once when it was the last one needed); the dataset is byte for byte the one that
+encoding in the foreground writes.
 
 Time is accounted per stage: plan (the planner), execute (physics and capture, minus
-rendering), render (the cameras), write (the dataset). The run configuration is saved beside
+rendering), render (the cameras), write (the dataset: encoding, in the background thread's own
+wall time when it ran there, and committing). The run configuration is saved beside
 the dataset as `DIR/meta/datafarm.json` (the writer's provenance file) and the per-attempt log
 as `DIR/meta/generate_log.jsonl`.
 
@@ -32,13 +37,16 @@ import json
 import logging
 import time
 from collections import Counter
-from collections.abc import Callable, Generator, Sequence
+from collections.abc import Callable, Generator, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from datafarm import __version__
-from datafarm.errors import ConfigError, InputError
+from datafarm.errors import ConfigError, DataError, DatafarmError, InputError
 from datafarm.export.lerobot import DatasetSpec, LeRobotWriter, PreparedEpisode, prepare_episode
 from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import (
@@ -50,6 +58,7 @@ from datafarm.pipeline.alignment import (
 )
 from datafarm.planning.tamp import PlanFailure, PlannerConfig, plan_task
 from datafarm.reference.bundle import ReferenceModel
+from datafarm.reference.episode import Episode
 from datafarm.sim.execute import ExecutionConfig, ExecutionResult, execute
 from datafarm.sim.recorder import IMAGE_FEATURES, RecorderConfig
 from datafarm.sim.station import Station
@@ -149,6 +158,34 @@ class AttemptOutcome:
     record: AttemptRecord
     prepared: PreparedEpisode | None = None
     alignment: dict[str, Any] | None = None
+    # Set instead of `prepared` when the episode is being encoded in the background: the
+    # encoding and its wall seconds (`_finish_encoding` waits for it).
+    encoding: Future[tuple[PreparedEpisode, float]] | None = None
+
+
+def _timed_prepare(
+    episode: Episode, images: Mapping[str, np.ndarray] | None, spec: DatasetSpec
+) -> tuple[PreparedEpisode, float]:
+    t0 = time.perf_counter()
+    return prepare_episode(episode, images, spec), time.perf_counter() - t0
+
+
+def _finish_encoding(outcome: AttemptOutcome) -> AttemptOutcome:
+    """The outcome with its background encoding done (its seconds charged to "write"). An error
+    in the encoder thread is raised here: a DatafarmError as it is, anything else as a one-line
+    DataError naming the seed."""
+    if outcome.encoding is None:
+        return outcome
+    try:
+        prepared, seconds = outcome.encoding.result()
+    except DatafarmError:
+        raise
+    except Exception as exc:
+        seed = outcome.record.seed
+        raise DataError(f"seed {seed}: encoding its episode failed: {type(exc).__name__}: {exc}") from exc
+    rec = outcome.record
+    rec = dataclasses.replace(rec, seconds=rec.seconds | {"write": rec.seconds["write"] + seconds})
+    return dataclasses.replace(outcome, record=rec, prepared=prepared, encoding=None)
 
 
 def attempt(
@@ -160,10 +197,12 @@ def attempt(
     mode: str = "raw",
     model: ReferenceModel | None = None,
     execution: ExecutionConfig | None = None,
+    encoder: ThreadPoolExecutor | None = None,
 ) -> AttemptOutcome:
     """Plan, execute and score one seed's demonstration; on success encode it for `spec` (the
-    dataset's; None: do not encode). Nothing is written: `generate` commits outcomes in seed
-    order, whichever process ran them. The "write" time is the encoding's.
+    dataset's; None: do not encode), in `encoder`'s thread when one is given (the outcome's
+    `encoding`). Nothing is written: `generate` commits outcomes in seed order, whichever
+    process ran them. The "write" time is the encoding's.
     """
     hooks.clock.reset()
     scene = sample_scene(task, seed)
@@ -187,16 +226,35 @@ def attempt(
         times = _stage_times(plan_s, ex, 0.0)
         failed = AttemptRecord(seed, "rubric failure", detail, times, subgoals=dict(rubric.subgoals))
         return AttemptOutcome(failed)
-    t1 = time.perf_counter()
-    rec = ex.recording
-    prepared = prepare_episode(rec.episode, rec.images, spec) if spec is not None else None
     record = alignment_record(result, model, mode, hooks.clock.seconds)
     alignment = json_safe(record | {"seed": seed, "execution": ex.record()})
     attempt_record = AttemptRecord(
-        seed, "success", "", _stage_times(plan_s, ex, time.perf_counter() - t1), rec.num_frames,
-        dict(rubric.subgoals),
-    )  # fmt: skip
-    return AttemptOutcome(attempt_record, prepared, alignment)
+        seed, "success", "", _stage_times(plan_s, ex, 0.0), ex.recording.num_frames, dict(rubric.subgoals)
+    )
+    return encode_outcome(attempt_record, ex.recording.episode, ex.recording.images, spec, alignment, encoder)
+
+
+def encode_outcome(
+    record: AttemptRecord,
+    episode: Episode,
+    images: Mapping[str, np.ndarray] | None,
+    spec: DatasetSpec | None,
+    alignment: dict[str, Any],
+    encoder: ThreadPoolExecutor | None = None,
+) -> AttemptOutcome:
+    """A successful attempt's outcome with its episode encoded for `spec` (None: not encoded),
+    here or, given `encoder`, in its thread; the encoding's seconds are added to "write"."""
+    if spec is None:
+        return AttemptOutcome(record, None, alignment)
+    if encoder is not None:
+        return AttemptOutcome(
+            record, alignment=alignment, encoding=encoder.submit(_timed_prepare, episode, images, spec)
+        )
+    prepared, seconds = _timed_prepare(episode, images, spec)
+    record = dataclasses.replace(
+        record, seconds=record.seconds | {"write": record.seconds["write"] + seconds}
+    )
+    return AttemptOutcome(record, prepared, alignment)
 
 
 # ---------------------------------------------------------------- worker processes
@@ -281,8 +339,12 @@ def generate(
     overwrite: bool = False,
     planner: PlannerConfig | None = None,
     workers: int = 1,
+    background_encoding: bool = True,
 ) -> GenerateSummary:
     """Generate `n` successful demonstrations of `task` into the LeRobot dataset at `out`.
+
+    background_encoding: with one worker, encode each success's images in a background thread
+    while the next attempt runs (the module docstring); False: encode before the next attempt.
 
     workers: processes that run attempts side by side (`_outcomes`; 1: all in this process).
     Outcomes are committed in seed order whichever worker finished first, so the dataset holds
@@ -310,33 +372,52 @@ def generate(
     successes = 0
     log_path = root / "meta" / "generate_log.jsonl"
 
+    encoder = ThreadPoolExecutor(1, "datafarm-encode") if background_encoding and cfg.workers == 1 else None
+
     def run_here(s: int) -> AttemptOutcome:
-        return attempt(task, s, spec, images, hooks, mode, reference)
+        return attempt(task, s, spec, images, hooks, mode, reference, encoder=encoder)
 
     outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, model, planner, spec, images))
+    pending: AttemptOutcome | None = None  # a success still encoding in the background
     with log_path.open("w") as log_file, (root / "meta" / "alignment.jsonl").open("w") as align_file:
+
+        def commit(out_s: AttemptOutcome) -> None:
+            nonlocal successes
+            rec = out_s.record
+            if out_s.prepared is not None:
+                t0 = time.perf_counter()
+                (index,) = writer.add_prepared([out_s.prepared])
+                seconds = rec.seconds | {"write": rec.seconds["write"] + time.perf_counter() - t0}
+                rec = dataclasses.replace(rec, episode_index=index, seconds=seconds)
+                align_file.write(json.dumps((out_s.alignment or {}) | {"episode_index": index}) + "\n")
+                align_file.flush()
+            records.append(rec)
+            successes += rec.outcome == "success"
+            log_file.write(json.dumps(asdict(rec)) + "\n")
+            log_file.flush()
+            if rec.outcome != "success":
+                log.info("seed %d: %s: %s", rec.seed, rec.outcome, rec.detail)
+            if progress is not None:
+                progress(successes, len(records), rec)
+
         try:
             for out_s in outcomes:
-                rec = out_s.record
-                if out_s.prepared is not None:
-                    t0 = time.perf_counter()
-                    (index,) = writer.add_prepared([out_s.prepared])
-                    seconds = rec.seconds | {"write": rec.seconds["write"] + time.perf_counter() - t0}
-                    rec = dataclasses.replace(rec, episode_index=index, seconds=seconds)
-                    align_file.write(json.dumps((out_s.alignment or {}) | {"episode_index": index}) + "\n")
-                    align_file.flush()
-                records.append(rec)
-                successes += rec.outcome == "success"
-                log_file.write(json.dumps(asdict(rec)) + "\n")
-                log_file.flush()
-                if rec.outcome != "success":
-                    log.info("seed %d: %s: %s", rec.seed, rec.outcome, rec.detail)
-                if progress is not None:
-                    progress(successes, len(records), rec)
-                if successes >= n:
+                if pending is not None:
+                    commit(_finish_encoding(pending))
+                    pending = None
+                if out_s.encoding is not None:
+                    pending = out_s
+                else:
+                    commit(out_s)
+                if successes + (pending is not None) >= n:
                     break
+            if pending is not None:
+                commit(_finish_encoding(pending))
+                pending = None
         finally:
             outcomes.close()
+            if encoder is not None:
+                encoder.shutdown(wait=True, cancel_futures=True)
     failures = Counter(r.outcome for r in records if r.outcome != "success")
     stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
     return GenerateSummary(
