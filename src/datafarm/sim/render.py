@@ -57,6 +57,7 @@ class CameraRenderer:
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name) < 0:
                 raise InputError(f"camera {name!r} is not in the model")
         self.cameras = tuple(cameras)
+        self.height, self.width = height, width
         _use_requested_gl_backend()
         self._renderer = mujoco.Renderer(model, height=height, width=width)
 
