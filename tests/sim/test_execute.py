@@ -90,15 +90,15 @@ def test_short_plan_tracks_and_records_at_15hz() -> None:
             min_jerk_segment(Q_NEAR, HOME, 1.5, "retreat"),
         )
     )
-    cfg = ExecutionConfig(final_hold=0.4)
+    cfg = ExecutionConfig(final_hold=0.4, early_settle=False)  # the planned settles, whole
     result = execute(station, plan, "wave", "test:ep0", cfg, NO_IMAGES)
     assert result.ok, result.failure
     assert result.tracking_error.shape == (4,) and np.all(result.tracking_error < 0.01)
     assert np.all(result.tracking.frame_median < 1e-3) and np.all(result.tracking.frame_max < 5e-3)
-    assert result.saturated_frames == 0
-    # The close goes out at the frame nearest the approach's end (1.5 s, halfway between frames
-    # 22 and 23: the later, 1.533 s), the open at frame 32 (2.133 s, nearest 2.1 s); 4.6 s in
-    # all with the hold, so 70 frames, the last frame's command applied for its whole period (to
+    assert result.saturated_frames == 0 and result.settle_skipped == {}
+    # The close goes out at the last frame at or before the approach's end (1.5 s: frame 22,
+    # 1.467 s), the open at frame 31 (2.067 s, the last at or before 2.1 s); 4.6 s in all with
+    # the hold, so 70 frames, the last frame's command applied for its whole period (to
     # physics step 2333, 4.666 s).
     assert result.sim_seconds == pytest.approx(4.666, abs=1e-9)
     rec = result.recording
@@ -115,17 +115,57 @@ def test_short_plan_tracks_and_records_at_15hz() -> None:
     np.testing.assert_allclose(ep.joint_position[0], HOME, atol=1e-6)
     np.testing.assert_allclose(ep.joint_position[-1], HOME, atol=2e-3)
     assert np.max(np.abs(ep.joint_position - HOME).max(axis=1)) == pytest.approx(0.4, abs=0.01)
-    # Gripper: commanded 0 -> 1 -> 0 at frames 23 and 32; the measured position follows.
+    # Gripper: commanded 0 -> 1 -> 0 at frames 22 and 31; the measured position follows.
     k = np.arange(T)
-    np.testing.assert_array_equal(ep.actions[:, 7], ((k >= 23) & (k < 32)) * 1.0)
+    np.testing.assert_array_equal(ep.actions[:, 7], ((k >= 22) & (k < 31)) * 1.0)
     np.testing.assert_array_equal(rec.gripper_command, ep.actions[:, 7])
-    assert ep.gripper_position[31] > 0.9  # the last frame before the open command
+    assert ep.gripper_position[30] > 0.9  # the last frame before the open command
     assert ep.gripper_position[0] < 0.02 and ep.gripper_position[-1] < 0.05
     # Executed motion within the limits, and the record says so.
     assert np.all(result.limits.velocity_ratio < 0.5) and np.all(result.limits.acceleration_ratio < 0.5)
     record = result.record()
-    assert set(record) == {"q_start", "tracking_error", "executed_limits", "saturated_frames"}
+    assert set(record) == {
+        "q_start",
+        "tracking_error",
+        "executed_limits",
+        "saturated_frames",
+        "settle_skipped_s",
+    }
     assert len(record["tracking_error"]["frame_median"]) == 7
+
+
+def test_a_gripper_step_ends_once_the_gripper_has_stopped() -> None:
+    """With early_settle (the default) the plan goes on as soon as the gripper has stopped: the
+    open goes out right after the fingers have closed and the retreat starts right after they
+    have opened, instead of after the planned 0.6 s each; the skipped settle is recorded."""
+    plan = TimedPlan(
+        (
+            min_jerk_segment(HOME, Q_NEAR, 1.5, "approach"),
+            GripperStep(1.0, 0.6, "close"),
+            GripperStep(0.0, 0.6, "open"),
+            min_jerk_segment(Q_NEAR, HOME, 1.5, "retreat"),
+        )
+    )
+    full = execute(Station(), plan, config=ExecutionConfig(early_settle=False), recorder=NO_IMAGES)
+    early = execute(Station(), plan, recorder=NO_IMAGES)
+    assert full.ok and early.ok, (full.failure, early.failure)
+    assert set(early.settle_skipped) == {1, 2}
+    assert all(0.1 < s < 0.6 for s in early.settle_skipped.values()), early.settle_skipped
+    skipped_frames = sum(early.settle_skipped.values()) * 15
+    assert early.recording.num_frames == pytest.approx(full.recording.num_frames - skipped_frames, abs=1.5)
+    g, cmd = early.recording.episode.gripper_position, early.recording.gripper_command
+    close, open_ = int(np.argmax(cmd > 0.5)), int(np.argmax((cmd < 0.5) & (np.arange(len(cmd)) > 22)))
+    assert close == 22 and g[open_] > 0.9 and g[open_ - 1] > 0.9  # closed, and then opened at once
+    # The arm starts back within two frames of the gripper's last moving frame.
+    q = early.recording.episode.joint_position
+    moving = np.flatnonzero(np.abs(np.diff(g)) > 0.01)
+    still_after = int(moving[moving > open_].max()) + 1
+    first_back = int(np.argmax((np.abs(q - Q_NEAR).max(axis=1) > 1e-3) & (np.arange(len(q)) > open_)))
+    assert first_back - still_after <= 2, (still_after, first_back)
+    # Both run the whole plan: the arm comes home, within the limits.
+    np.testing.assert_allclose(q[-1], HOME, atol=2e-3)
+    assert np.all(early.limits.acceleration_ratio < 0.5)
+    assert early.record()["settle_skipped_s"] == [early.settle_skipped[1], early.settle_skipped[2]]
 
 
 def test_actions_are_the_commands_sent() -> None:
@@ -308,12 +348,18 @@ def test_plan_validation() -> None:
     np.testing.assert_allclose(qd_mid[0], (Q_NEAR - HOME) / 2, atol=1e-12)
 
 
-@pytest.mark.parametrize(("duration", "frame"), [(1.49, 22), (1.5, 23), (1.51, 23), (1.55, 23), (1.57, 24)])
-def test_a_gripper_command_goes_out_at_the_nearest_frame(duration: float, frame: int) -> None:
-    """Actions change only at frames (1/15 s): a gripper step starting at `duration` s takes the
-    frame nearest it (the later on a tie), and the plan's timing is kept."""
+@pytest.mark.parametrize(
+    ("duration", "lead", "frame"),
+    [(1.49, 0.0, 22), (1.5, 0.0, 22), (1.51, 0.0, 22), (1.55, 0.0, 23), (1.57, 0.0, 23), (1.55, 1 / 15, 22)],
+)
+def test_a_gripper_command_goes_out_at_the_last_frame_at_or_before_its_step(
+    duration: float, lead: float, frame: int
+) -> None:
+    """Actions change only at frames (1/15 s): a gripper step starting at `duration` s goes out
+    at the last frame at or before `lead` s ahead of it (frame 22 at 1.467 s, 23 at 1.533 s),
+    so the fingers start while the arm still moves into the event; the plan's timing is kept."""
     plan = TimedPlan((min_jerk_segment(HOME, Q_NEAR, duration), GripperStep(1.0, 0.6)))
-    ref = plan_reference(plan, 0.002, final_hold=0.0)
+    ref = plan_reference(plan, 0.002, final_hold=0.0, gripper_lead=lead)
     first_closed = int(np.argmax(ref.gripper > 0.5))
     assert first_closed == round(frame / 15 / 0.002)
     assert ref.step_end[0] == math.ceil(duration / 0.002 - 1e-9)  # the arm segment, unchanged

@@ -109,6 +109,12 @@ def gripper_position(station: Station) -> float:
     return float(np.clip(q / DRIVER_CLOSED, 0.0, 1.0))
 
 
+def gripper_speed(station: Station) -> float:
+    """Measured gripper speed |d position / dt| (1/s; position 0 open .. 1 closed) of the driver joint."""
+    v = station.data.qvel[station.model.joint(DRIVER_JOINT).dofadr[0]]
+    return float(abs(v) / DRIVER_CLOSED)
+
+
 class Controller:
     """Steps one station's physics under hybrid joint impedance toward a target and a gripper command."""
 

@@ -6,9 +6,9 @@ A `TimedPlan` is what a planner hands the executor: a sequence of steps, each ei
   (optionally velocities qd (K, 7)), with a `label` ("approach", "grasp", "lift", "transit",
   "place", "retreat", ...) and `holding`, the object that must stay in the gripper throughout
   (None: nothing expected); or
-* a `GripperStep`: a gripper position command (0 open .. 1 closed) held for `settle` seconds
-  while the arm holds its last target; `holding` names the object that must be between the
-  pads when the step ends (for a close), or None.
+* a `GripperStep`: a gripper position command (0 open .. 1 closed) held for at most `settle`
+  seconds while the arm holds its last target; `holding` names the object that must be between
+  the pads when the step ends (for a close), or None.
 
 Consecutive arm segments must join (the end of one is the start of the next, within 1 mrad).
 The reference between knots is a cubic Hermite spline through (t, q, qd); when qd is not given
@@ -17,8 +17,9 @@ trajectories densely (the control rate, or at least a few tens of Hz) and start 
 segment at rest. `min_jerk_segment` builds such a segment between two configurations.
 
 `execute` lays the plan out at the physics rate (`plan_reference`: the reference position,
-velocity and gripper command at every 2 ms step; a gripper command goes out at the frame
-nearest the start of its step, since actions change only at frames), resets the station
+velocity and gripper command at every 2 ms step; a gripper command goes out at the last frame at
+or before the start of its step, since actions change only at frames, so that the fingers start
+while the arm still moves into the event at the plan's boundary speed), resets the station
 to the plan's start and holds still for `preroll` seconds (objects settle, not recorded). Then it
 drives the robot exactly as a policy would (`datafarm.sim.droid.run_frames`): at every 1/15 s
 frame it records the observation, chooses the joint-velocity action whose target the
@@ -27,6 +28,14 @@ rounds it to float32 (the dataset's precision, so the label is bit for bit what 
 records it and applies it for one control period. It runs on for `final_hold` seconds after
 the plan (recorded, so that placed objects come to rest before the rubric reads the last frame).
 The recorded action of a frame is the command sent at that frame, the last frame's included.
+
+A gripper step ends as soon as the gripper has stopped (`ExecutionConfig.early_settle`: its
+measured speed under `gripper_still`, at least one control period after its command; at most
+the step's `settle`), and the plan goes on from there, as a teleoperator lifts once the fingers
+have closed: the rest of the settle is skipped (`_Clock`), so the arm does not stand still
+through gripper events. Measured on plate datafarm seed 0 (v_grip 0.077 rad/s): the 2F-85
+closes on a plush within one frame and opens in about six, and with the whole settle held the
+speeds at the frame after each event were 0.001-0.013 rad/s.
 
 While it runs it checks for execution failures and stops at the first one:
 
@@ -55,6 +64,7 @@ from __future__ import annotations
 
 import itertools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -64,7 +74,7 @@ from scipy.interpolate import CubicHermiteSpline
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.robot.limits import LIMITS
-from datafarm.sim.control import ImpedanceGains, min_jerk
+from datafarm.sim.control import ImpedanceGains, gripper_speed, min_jerk
 from datafarm.sim.droid import F_HZ, DroidRobot, frame_step, joint_delta_to_velocity, run_frames
 from datafarm.sim.recorder import (
     ARM,
@@ -145,7 +155,8 @@ class ArmSegment:
 
 @dataclass(frozen=True)
 class GripperStep:
-    """Command the gripper to `position` (0 open .. 1 closed) and wait `settle` s, the arm holding still.
+    """Command the gripper to `position` (0 open .. 1 closed) and wait at most `settle` s (until the
+    gripper has stopped, with `ExecutionConfig.early_settle`), the arm holding still.
 
     holding: the object that must be between the pads when the step ends (a grasp), or None.
     """
@@ -216,7 +227,13 @@ class ExecutionConfig:
     """Executor settings (seconds, radians, newtons). gains: the robot's impedance controller
     (Polymetis' defaults). velocity_weight: how much the command choice weighs the plan's
     velocity at the next frame against its position; correction: the share of the arm's
-    deviation from the plan that one command corrects (both `datafarm.sim.tracking`)."""
+    deviation from the plan that one command corrects (both `datafarm.sim.tracking`).
+    gripper_lead: a gripper command goes out at the last frame at or before this long ahead of
+    its step's start (0: at or before the start; measured on plate datafarm seed 0, median speed
+    into the events 0.034 rad/s for the nearest frame, 0.066 for 0, 0.11 for one frame ahead,
+    against v_grip 0.077). early_settle / gripper_still: a gripper step ends once the gripper's
+    speed is under gripper_still (1/s of its travel; 0.15 = 0.01 per 15 Hz frame, the gripper
+    events' threshold) (module docstring)."""
 
     preroll: float = 0.5
     final_hold: float = 0.4
@@ -229,6 +246,9 @@ class ExecutionConfig:
     gains: ImpedanceGains = field(default_factory=ImpedanceGains)
     velocity_weight: float = 0.1
     correction: float = 0.7
+    gripper_lead: float = 0.0
+    early_settle: bool = True
+    gripper_still: float = 0.15
 
     def __post_init__(self) -> None:
         if self.preroll < 0.0 or self.final_hold < 0.0:
@@ -240,6 +260,10 @@ class ExecutionConfig:
         check_velocity_weight(self.velocity_weight)
         if not 0.0 < self.correction <= 1.0:
             raise ConfigError(f"ExecutionConfig.correction must be in (0, 1], got {self.correction}")
+        if not 0.0 <= self.gripper_lead <= 1.0:
+            raise ConfigError(f"ExecutionConfig.gripper_lead must be in [0, 1] s, got {self.gripper_lead}")
+        if not self.gripper_still > 0.0:
+            raise ConfigError(f"ExecutionConfig.gripper_still must be > 0, got {self.gripper_still}")
 
 
 @dataclass(frozen=True)
@@ -293,6 +317,8 @@ class ExecutionResult:
     replay starts there). tracking_error: (steps,) max |q_ref - q| (rad) per plan step (NaN for
     steps not reached). tracking: `TrackingStats`; limits: `ExecutedLimits`; saturated_frames:
     frames whose action reached |v| = 1 on some joint (one action could not command enough).
+    settle_skipped: {plan step: seconds} of each gripper step's settle skipped once the gripper
+    had stopped (`ExecutionConfig.early_settle`).
     sim_seconds: simulated time recorded. wall_seconds: wall time of the recorded part;
     render_seconds and capture_seconds are parts of it (physics = wall - capture).
     """
@@ -304,6 +330,7 @@ class ExecutionResult:
     tracking: TrackingStats
     limits: ExecutedLimits
     saturated_frames: int
+    settle_skipped: dict[int, float]
     sim_seconds: float
     wall_seconds: float
     render_seconds: float
@@ -324,6 +351,7 @@ class ExecutionResult:
             "tracking_error": self.tracking.to_dict(),
             "executed_limits": self.limits.to_dict(),
             "saturated_frames": self.saturated_frames,
+            "settle_skipped_s": [self.settle_skipped[k] for k in sorted(self.settle_skipped)],
         }
 
 
@@ -385,19 +413,22 @@ class PlanReference:
     num_frames: int
 
 
-def _nearest_frame_step(n: int, dt: float, fps: float) -> int:
-    """The physics step of the frame nearest physics step n (the later one on a tie)."""
-    k = int(np.floor(n * dt * fps))
-    return min((frame_step(k, dt, fps), frame_step(k + 1, dt, fps)), key=lambda i: (abs(i - n), -i))
+def _frame_step_at_or_before(n: int, dt: float, fps: float) -> int:
+    """The physics step of the last frame at or before physics step n (the first frame for n < 0)."""
+    k = int(np.floor(max(n, 0) * dt * fps + 1e-9))
+    return frame_step(k + 1, dt, fps) if frame_step(k + 1, dt, fps) <= n else frame_step(k, dt, fps)
 
 
-def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F_HZ) -> PlanReference:
+def plan_reference(
+    plan: TimedPlan, dt: float, final_hold: float, fps: float = F_HZ, gripper_lead: float = 0.0
+) -> PlanReference:
     """Lay `plan` out at physics step dt (see the module docstring) with `final_hold` s at the end.
 
     An arm segment of duration D takes ceil(D / dt) steps of its spline; a gripper step
-    round(settle / dt) steps, its command in force from the frame nearest its start (at most
-    half a control period early or late: actions change only at frames). The arrays run on,
-    holding, to the last frame's control period.
+    round(settle / dt) steps, its command in force from the last frame at or before
+    `gripper_lead` s ahead of its start (actions change only at frames; never before the
+    previous gripper command), so that the fingers start while the arm still moves into the
+    event. The arrays run on, holding, to the last frame's control period.
     """
     q_parts, qd_parts = [plan.q_start[None]], [np.zeros((1, 7))]
     step_of: list[np.ndarray] = [np.zeros(1, dtype=int)]
@@ -421,7 +452,8 @@ def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F
         else:
             count = round(s.settle / dt)
             hold(count, i)
-            events.append((max(_nearest_frame_step(n, dt, fps), events[-1][0]), s.position))
+            start = _frame_step_at_or_before(n - round(gripper_lead / dt), dt, fps)
+            events.append((max(start, events[-1][0]), s.position))
         n += count
         ends.append(n)
     n_hold = round(final_hold / dt)
@@ -436,40 +468,102 @@ def plan_reference(plan: TimedPlan, dt: float, final_hold: float, fps: float = F
     )
 
 
+@dataclass
+class _Clock:
+    """Where the run is in the plan's reference: physics step i of the recording is reference
+    entry ``i + offset`` (clamped to the last), offset the reference steps skipped by gripper
+    steps that ended early, and the gripper command in force. Shared by the tracker (which sets
+    both) and the monitor."""
+
+    last: int
+    offset: int = 0
+    gripper: float = 0.0  # the gripper command sent last
+
+    def index(self, i: int) -> int:
+        return min(i + self.offset, self.last)
+
+
 class PlanTracker:
     """The policy that executes a plan: at frame k, the lead-compensated joint-velocity action
-    toward the reference at frame k + 1 (less the share 1 - correction of the arm's deviation
-    now) and the gripper command in force at frame k, rounded to float32 (`datafarm.sim.tracking`)."""
+    toward the reference one control period ahead (less the share 1 - correction of the arm's
+    deviation now) and the gripper command in force at the period's middle, rounded to float32
+    (`datafarm.sim.tracking`). With ``early_settle`` it ends a gripper step at the first frame
+    at which the gripper has stopped (module docstring). frame_ref: the reference entry of each
+    frame so far."""
 
     def __init__(
-        self, robot: DroidRobot, ref: PlanReference, cfg: ExecutionConfig, fps: float = F_HZ
-    ) -> None:
+        self, robot: DroidRobot, ref: PlanReference, cfg: ExecutionConfig, fps: float = F_HZ,
+        plan: TimedPlan | None = None, clock: _Clock | None = None,
+        is_held: Callable[[str], bool] | None = None,
+    ) -> None:  # fmt: skip
         self.robot, self.ref, self.fps = robot, ref, fps
         self.velocity_weight, self.correction = cfg.velocity_weight, cfg.correction
         self.dt = float(robot.station.model.opt.timestep)
+        self.clock = clock or _Clock(len(ref.q) - 1)
+        self.gripper_steps: dict[int, str | None] = (
+            {i: s.holding for i, s in enumerate(plan.steps) if isinstance(s, GripperStep)}
+            if plan is not None and cfg.early_settle
+            else {}
+        )
+        self.is_held = is_held
+        self.gripper_still = cfg.gripper_still
         self.saturated = 0
+        self.frame_ref: list[int] = []
+        self.skipped_s: dict[int, float] = {}  # plan step -> settle seconds skipped
+        self._sent, self._sent_frame = 0.0, 0
+
+    def _gripper_stopped(self, k: int, step: int) -> bool:
+        """Whether gripper step `step` can end at frame k: the gripper has been commanded at least
+        one control period ago and now moves slower than gripper_still, and the object a grasp
+        closes on is between the pads (a soft toy can stop the fingers before both pads touch)."""
+        if k <= self._sent_frame or gripper_speed(self.robot.station) >= self.gripper_still:
+            return False
+        holding = self.gripper_steps[step]
+        return holding is None or self.is_held is None or self.is_held(holding)
 
     def __call__(self, k: int) -> np.ndarray:
         st, ctl = self.robot.station, self.robot.controller
         i0, i1 = frame_step(k, self.dt, self.fps), frame_step(k + 1, self.dt, self.fps)
+        r0 = self.clock.index(i0)
+        step = int(self.ref.step[r0])
+        if step in self.gripper_steps and step not in self.skipped_s and self._gripper_stopped(k, step):
+            end = int(self.ref.step_end[step])
+            self.skipped_s[step] = max(end - r0, 0) * self.dt
+            self.clock.offset += max(end - r0, 0)
+            r0 = self.clock.index(i0)
+        r1 = self.clock.index(i1)
+        self.frame_ref.append(r0)
         T = (i1 - i0) * self.dt
         Kp, Kd = ctl.joint_gains()
         response = period_response(ctl.arm_inertia(), Kp, Kd, T)
         q0 = st.arm_q()
-        aim = self.ref.q[i1] + (1.0 - self.correction) * (q0 - self.ref.q[i0])
-        x_d = lead_target(q0, st.arm_qd(), aim, self.ref.qd[i1], response, T, self.velocity_weight)
+        aim = self.ref.q[r1] + (1.0 - self.correction) * (q0 - self.ref.q[r0])
+        x_d = lead_target(q0, st.arm_qd(), aim, self.ref.qd[r1], response, T, self.velocity_weight)
         v = joint_delta_to_velocity(x_d - q0).astype(np.float32)
         self.saturated += bool(np.max(np.abs(v)) >= 1.0)
-        return np.concatenate([v, [np.float32(self.ref.gripper[i0])]]).astype(np.float64)
+        # The command in force at the middle of this period: without skips the gripper events
+        # sit on frames and this is the one in force at r0; after a skip, the nearest frame's.
+        grip = np.float32(self.ref.gripper[(r0 + r1) // 2])
+        if grip != self._sent:
+            self._sent, self._sent_frame = float(grip), k
+        self.clock.gripper = float(grip)
+        return np.concatenate([v, [grip]]).astype(np.float64)
 
 
 class _Run:
     """Mutable state of one execution: the checks run after every physics step (`monitor`)."""
 
     def __init__(
-        self, station: Station, rec: Recorder, cfg: ExecutionConfig, plan: TimedPlan, ref: PlanReference
+        self,
+        station: Station,
+        rec: Recorder,
+        cfg: ExecutionConfig,
+        plan: TimedPlan,
+        ref: PlanReference,
+        clock: _Clock | None = None,
     ) -> None:
         self.st, self.rec, self.cfg, self.plan, self.ref = station, rec, cfg, plan, ref
+        self.clock = clock or _Clock(len(ref.q) - 1)
         self.dt = float(station.model.opt.timestep)
         self.fps = rec.config.fps
         self.n = 0  # physics steps since the recording started
@@ -490,25 +584,35 @@ class _Run:
     def label(self, step: int) -> str:
         return self.plan.steps[step].label if step < len(self.plan.steps) else "final_hold"
 
+    def _grasp(self, step: int) -> str | None:
+        """The object a gripper step `step` must leave between the pads, or None."""
+        s = self.plan.steps[step] if 0 <= step < len(self.plan.steps) else None
+        return s.holding if isinstance(s, GripperStep) else None
+
     def monitor(self, i: int) -> bool:
-        """Checks after physics step i; True when the run must stop."""
+        """Checks after physics step i; True when the run must stop (a failure, or the end of
+        the reference reached at the end of a control period)."""
         self.n = i
-        step = int(self.ref.step[i])
+        r = self.clock.index(i)
+        step = int(self.ref.step[r])
         if step != self._step:
+            grasped = self._grasp(self._step)  # a grasp that has just ended, early or not
+            if self.failure is None and grasped is not None and not self.is_held(grasped):
+                self._fail("not_grasped", f"{grasped} is not between the pads after closing", self._step)
             self._step, self._missing = step, 0
         q, qd = self.st.arm_q(), self.st.arm_qd()
-        err = np.abs(self.ref.q[i] - q)  # (7,)
+        err = np.abs(self.ref.q[r] - q)  # (7,)
         self.error[step] = max(np.nan_to_num(self.error[step]), float(err.max()))
         np.maximum(self.physics_max, err, out=self.physics_max)
+        period_end = i == frame_step(self._frame + 1, self.dt, self.fps)
         self._check_limits(i, step, q, qd)
         holding = getattr(self.plan.steps[step], "holding", None) if step < len(self.plan.steps) else None
+        if self.clock.gripper < 0.5:
+            holding = None  # the release has gone out: nothing is held any more
         is_gripper = step < len(self.plan.steps) and isinstance(self.plan.steps[step], GripperStep)
         if self.failure is None and i % self.cfg.check_every == 0:
             self._check(err, step, None if is_gripper else holding)
-        grasp_ends = is_gripper and holding is not None and i == self.ref.step_end[step]
-        if self.failure is None and grasp_ends and not self.is_held(holding):  # type: ignore[arg-type]
-            self._fail("not_grasped", f"{holding} is not between the pads after closing", step)
-        return self.failure is not None
+        return self.failure is not None or (period_end and i + self.clock.offset >= self.clock.last)
 
     def _check_limits(self, i: int, step: int, q: np.ndarray, qd: np.ndarray) -> None:
         v_ratio = np.abs(qd) / LIMITS.v_max
@@ -586,12 +690,12 @@ def start_robot(station: Station, q0: np.ndarray, cfg: ExecutionConfig) -> Droid
 
 
 def frame_tracking(
-    recording: Recording, ref: PlanReference, dt: float, fps: float = F_HZ
+    recording: Recording, ref: PlanReference, frame_ref: list[int]
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Max and median (7,) over the recorded frames of |q - q_ref| at each frame's physics step."""
+    """Max and median (7,) over the recorded frames of |q - q_ref| at each frame's reference
+    entry frame_ref (T,) (the frame's physics step plus the settle skipped before it)."""
     q = recording.episode.joint_position  # (T, 7)
-    steps = [frame_step(k, dt, fps) for k in range(q.shape[0])]
-    err = np.abs(q - ref.q[steps])  # (T, 7)
+    err = np.abs(q - ref.q[np.asarray(frame_ref[: q.shape[0]], dtype=np.int64)])  # (T, 7)
     return err.max(axis=0), np.median(err, axis=0)
 
 
@@ -608,17 +712,18 @@ def execute(
     _validate_objects(plan, station)
     dt = float(station.model.opt.timestep)
     rec_cfg = recorder or RecorderConfig()
-    ref = plan_reference(plan, dt, cfg.final_hold, rec_cfg.fps)
+    ref = plan_reference(plan, dt, cfg.final_hold, rec_cfg.fps, cfg.gripper_lead)
     q0 = start_configuration(plan.q_start)
     robot = start_robot(station, q0, cfg)
+    clock = _Clock(len(ref.q) - 1)
     with Recorder(station, instruction, source, rec_cfg) as rec:
-        run = _Run(station, rec, cfg, plan, ref)
-        tracker = PlanTracker(robot, ref, cfg, rec_cfg.fps)
+        run = _Run(station, rec, cfg, plan, ref, clock)
+        tracker = PlanTracker(robot, ref, cfg, rec_cfg.fps, plan, clock, run.is_held)
         t0 = time.perf_counter()
         run_frames(robot, rec, tracker, ref.num_frames, run.monitor, fps=rec_cfg.fps)
         wall = time.perf_counter() - t0
         recording = rec.finish()
-    frame_max, frame_median = frame_tracking(recording, ref, dt, rec_cfg.fps)
+    frame_max, frame_median = frame_tracking(recording, ref, tracker.frame_ref)
     return ExecutionResult(
         recording=recording,
         failure=run.failure,
@@ -629,6 +734,7 @@ def execute(
             run.velocity_ratio.copy(), run.acceleration_ratio.copy(), run.peak_acceleration_ratio.copy()
         ),
         saturated_frames=tracker.saturated,
+        settle_skipped={int(k): float(v) for k, v in tracker.skipped_s.items()},
         sim_seconds=run.t,
         wall_seconds=wall,
         render_seconds=rec.render_seconds,
