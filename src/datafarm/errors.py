@@ -36,5 +36,9 @@ class PlanningError(DatafarmError):
     """The planner could not produce a feasible plan (carries a failure reason)."""
 
 
-class OutputError(DatafarmError):
-    """An output file or folder cannot be written (names the path)."""
+class OutputError(DatafarmError, OSError):
+    """An output file or folder cannot be written, or may not be (names the path)."""
+
+
+class RunInterruptedError(DatafarmError):
+    """The user interrupted a run (Ctrl-C); the CLI exits 130 (128 + SIGINT) with this message."""

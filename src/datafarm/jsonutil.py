@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -54,6 +55,32 @@ def check_output_file(path: Path) -> Path:
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
-    if not parent.is_dir() or not os.access(parent, os.W_OK):
+    if not parent.is_dir() or not _can_write_in(parent):
+        raise OutputError(f"{path}: cannot write there ({parent} is not a writable folder)")
+    return path
+
+
+def _can_write_in(folder: Path) -> bool:
+    """Whether a probe folder can be created (and is removed at once) in `folder`: a real
+    write, since permission bits do not tell for root or a read-only mount."""
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".datafarm-probe-", dir=folder))
+    except OSError:
+        return False
+    return True
+
+
+def check_output_dir(path: Path) -> Path:
+    """OutputError unless a folder can be written at `path` (checked before any work starts): it
+    must not be a file, and it or its nearest existing parent must be a writable folder."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: is a file, expected a folder")
+    parent = path
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise OutputError(f"{path}: cannot be created ({parent} is a file, not a folder)")
+    if not _can_write_in(parent):
         raise OutputError(f"{path}: cannot write there ({parent} is not a writable folder)")
     return path

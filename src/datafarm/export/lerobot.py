@@ -43,6 +43,14 @@ Atomic commits: every file is written under a temporary dot-name and renamed int
 commit record: a crash at any point leaves the episodes committed before it readable and
 consistent; at worst one data file of the interrupted commit exists that no metadata lists yet.
 `add_episodes` commits a whole group at once (one metadata rewrite for the group).
+
+Output folders (`check_dataset_root`): the root must be new, an empty folder, or a dataset
+datafarm wrote (it always writes `meta/datafarm.json`); another tool's dataset or a folder of
+other files is refused, and `overwrite` replaces only datafarm's own datasets. With
+`resume=True` the writer reopens a dataset it wrote and continues after its last committed
+episode (`meta/info.json`'s `total_episodes`): metadata rows and data files of an interrupted
+commit beyond it are dropped, so a resumed dataset is byte for byte the one an uninterrupted
+run writes.
 """
 
 from __future__ import annotations
@@ -62,7 +70,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from PIL import Image
 
-from datafarm.errors import ConfigError, DataError, InputError
+from datafarm.errors import ConfigError, DataError, InputError, OutputError
+from datafarm.jsonutil import check_output_dir
 from datafarm.reference.episode import Episode
 
 Version = Literal["v2.1", "v3.0"]
@@ -72,6 +81,7 @@ DEFAULT_CHUNK_SIZE = 1000
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V30_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+PROVENANCE_PATH = "meta/datafarm.json"  # written by every datafarm writer: marks a dataset as ours
 INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 # lerobot's check_timestamps_sync tolerance: timestamps must sit on the 1/fps grid.
 TIMESTAMP_TOL_S = 1e-4
@@ -374,6 +384,58 @@ def prepare_episode(
 
 
 # ---------------------------------------------------------------------------------------------
+# Output folders: what a root holds, and whether a writer may use it
+
+
+def _is_leftover(path: Path) -> bool:
+    """A temporary file of an interrupted atomic write (`_tmp_path`), or a folder."""
+    return path.is_dir() or (path.name.startswith(".") and path.name.endswith(".tmp"))
+
+
+def dataset_kind(root: Path) -> Literal["new", "datafarm", "foreign", "other"]:
+    """What `root` holds: "new" (nothing there, an empty folder, or only the temporary files of
+    an interrupted write), "datafarm" (a dataset with `meta/datafarm.json`), "foreign" (a
+    LeRobot dataset another tool wrote) or "other" (files that are no dataset)."""
+    if not root.is_dir():
+        return "new"
+    if (root / PROVENANCE_PATH).is_file():
+        return "datafarm"
+    if (root / "meta" / "info.json").exists():
+        return "foreign"
+    if all(_is_leftover(p) for p in root.rglob("*")):
+        return "new"
+    return "other"
+
+
+def _listing(root: Path, limit: int = 3) -> str:
+    names = sorted(p.name + ("/" if p.is_dir() else "") for p in root.iterdir())
+    more = f" and {len(names) - limit} more" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def check_dataset_root(root: Path, overwrite: bool = False) -> str:
+    """The root's `dataset_kind` when a writer may use it (before any work starts): OutputError
+    when it is a file, cannot be written, or holds another tool's dataset or other files (they
+    are never deleted, `overwrite` or not); DataError when it holds a datafarm dataset and
+    `overwrite` is False."""
+    check_output_dir(root)
+    kind = dataset_kind(root)
+    if kind == "datafarm" and not overwrite:
+        raise DataError(f"{root}: already holds a dataset (--overwrite replaces it)")
+    if kind == "foreign":
+        raise OutputError(
+            f"{root}: holds a dataset that datafarm did not write (no {PROVENANCE_PATH}); it is "
+            "never replaced: remove it yourself or choose another --out"
+        )
+    if kind == "other":
+        raise OutputError(
+            f"{root}: is not empty and holds no dataset (found {_listing(root)}); "
+            "choose a new or empty folder"
+        )
+    return kind
+
+
+# ---------------------------------------------------------------------------------------------
 # The writer
 
 
@@ -398,8 +460,10 @@ class LeRobotWriter:
     >>> w.add_episode(episode)                 # committed atomically on return
     >>> w.add_episodes(episodes)               # a group, committed at once
 
-    The root must not hold a dataset already unless `overwrite=True` (which deletes its
-    `meta/` and `data/` folders first). `provenance` is saved as `meta/datafarm.json`.
+    The root is checked by `check_dataset_root`: a dataset already there is replaced only with
+    `overwrite=True` (its `meta/` and `data/` folders are deleted first), and only when datafarm
+    wrote it; `resume=True` continues a dataset datafarm wrote instead (a new or empty root
+    starts a new one). `provenance` (default {}) is saved as `meta/datafarm.json`.
     """
 
     def __init__(
@@ -409,24 +473,105 @@ class LeRobotWriter:
         *,
         overwrite: bool = False,
         provenance: Mapping[str, Any] | None = None,
+        resume: bool = False,
     ) -> None:
+        if overwrite and resume:
+            raise ConfigError("overwrite and resume exclude each other")
         self.root = Path(root)
         self.spec = spec or DatasetSpec()
         self.features = features_of(self.spec)
         self.schema = frame_schema(self.features)
         self._state = _State()
-        self._prepare_root(overwrite)
-        if provenance is not None:
-            _atomic_bytes(self.root / "meta" / "datafarm.json", _json(dict(provenance)))
-        self._write_info()
+        kind = check_dataset_root(self.root, overwrite=overwrite or resume)
+        try:
+            if resume and kind == "datafarm" and (self.root / "meta" / "info.json").is_file():
+                self._load()
+            else:
+                self._prepare_root(kind)
+            self.write_provenance(provenance or {})
+            self._write_info()
+        except OSError as exc:
+            raise OutputError(f"{self.root}: cannot write the dataset ({exc.strerror or exc})") from None
 
-    def _prepare_root(self, overwrite: bool) -> None:
-        if (self.root / "meta" / "info.json").exists() or (self.root / "data").exists():
-            if not overwrite:
-                raise DataError(f"{self.root}: already holds a dataset (pass overwrite=True to replace it)")
+    def _prepare_root(self, kind: str) -> None:
+        if kind == "datafarm":
             for sub in ("meta", "data"):
                 shutil.rmtree(self.root / sub, ignore_errors=True)
         self.root.mkdir(parents=True, exist_ok=True)
+
+    def write_provenance(self, provenance: Mapping[str, Any]) -> None:
+        """(Re)write `meta/datafarm.json` atomically."""
+        _atomic_bytes(self.root / PROVENANCE_PATH, _json(dict(provenance)))
+
+    # ----- resuming: the committed state read back from disk
+
+    def _load(self) -> None:
+        """Reopen the dataset at root: the state of its committed episodes (info.json's
+        `total_episodes`), anything an interrupted commit wrote beyond them dropped."""
+        where = self.root / "meta" / "info.json"
+        info = _read_json_object(where)
+        for key in ("codebase_version", "fps", "features"):
+            mine = {"codebase_version": self.spec.version, "fps": self.spec.fps, "features": self.features}
+            if info.get(key) != mine[key]:
+                raise DataError(f"{where}: field {key!r} differs from this run's dataset ({mine[key]!r})")
+        n, n_tasks = int(info.get("total_episodes", -1)), int(info.get("total_tasks", -1))
+        if n < 0 or n_tasks < 0:
+            raise DataError(f"{where}: fields 'total_episodes' and 'total_tasks' must be counts")
+        if self.spec.version == "v2.1":
+            self._load_v21(n, n_tasks)
+        else:
+            self._load_v30(n, n_tasks)
+        st = self._state
+        st.total_frames = sum(int(e["length"]) for e in st.episodes)
+        if st.total_frames != info.get("total_frames"):
+            raise DataError(f"{where}: field 'total_frames' is not the sum of the episodes' lengths")
+        if n and self.spec.version == "v2.1":
+            self._write_v21_meta()
+        elif n:
+            self._write_v30_meta()
+
+    def _load_v21(self, n: int, n_tasks: int) -> None:
+        meta, st = self.root / "meta", self._state
+        if n:
+            st.episodes = _read_rows(meta / "episodes.jsonl", n)
+            rows = _read_rows(meta / "episodes_stats.jsonl", n)
+            st.episode_stats = [_stats_arrays(r["stats"]) for r in rows]
+            tasks = _read_rows(meta / "tasks.jsonl", n_tasks)
+            st.tasks = {t["task"]: int(t["task_index"]) for t in tasks}
+        for path in (self.root / "data").glob("chunk-*/episode_*.parquet"):
+            if int(path.stem.split("_")[1]) >= n:  # written by a commit that did not finish
+                path.unlink()
+
+    def _load_v30(self, n: int, n_tasks: int) -> None:
+        st = self._state
+        rows = []
+        for path in sorted(self.root.glob("meta/episodes/chunk-*/file-*.parquet")):
+            rows += [r for r in pq.read_table(path).to_pylist() if r["episode_index"] < n]
+        rows.sort(key=lambda r: r["episode_index"])
+        if [r["episode_index"] for r in rows] != list(range(n)):
+            raise DataError(f"{self.root / 'meta/episodes'}: does not list episodes 0..{n - 1}")
+        key = (rows[-1]["data/chunk_index"], rows[-1]["data/file_index"]) if rows else (0, 0)
+        for r in rows:
+            st.episodes.append(
+                {"episode_index": r["episode_index"], "tasks": r["tasks"], "length": r["length"]}
+            )
+            st.episode_stats.append(
+                {k: {s: np.asarray(r[f"stats/{k}/{s}"]) for s in STAT_KEYS} for k in self.features}
+            )
+        if n:
+            tasks = pq.read_table(self.root / "meta" / "tasks.parquet").to_pylist()
+            st.tasks = {t["task"]: int(t["task_index"]) for t in tasks if t["task_index"] < n_tasks}
+            st.file_key = key
+            st.file_rows = [r for r in rows if (r["data/chunk_index"], r["data/file_index"]) == key]
+            data = pq.read_table(self.root / V30_DATA_PATH.format(chunk_index=key[0], file_index=key[1]))
+            data = data.cast(self.schema)
+            start = st.file_rows[0]["dataset_from_index"]
+            st.file_tables = [data.slice(r["dataset_from_index"] - start, r["length"]) for r in st.file_rows]
+        for pattern in ("data/chunk-*/file-*.parquet", "meta/episodes/chunk-*/file-*.parquet"):
+            for path in self.root.glob(pattern):
+                file_key = (int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1]))
+                if file_key > key or not n:  # written by a commit that did not finish
+                    path.unlink()
 
     @property
     def total_episodes(self) -> int:
@@ -464,9 +609,12 @@ class LeRobotWriter:
                 raise InputError(
                     f"prepared episode has fields {sorted(p.columns)}, the dataset has {sorted(expected)}"
                 )
-        if self.spec.version == "v2.1":
-            return self._commit_v21(prepared)
-        return self._commit_v30(prepared)
+        try:
+            if self.spec.version == "v2.1":
+                return self._commit_v21(prepared)
+            return self._commit_v30(prepared)
+        except OSError as exc:
+            raise OutputError(f"{self.root}: cannot write the dataset ({exc.strerror or exc})") from None
 
     # ----- shared bookkeeping
 
@@ -541,6 +689,10 @@ class LeRobotWriter:
             _atomic_table(self.root / rel, table)
             self._record(p, self._full_stats(p, table))
             indices.append(index)
+        self._write_v21_meta()
+        return indices
+
+    def _write_v21_meta(self) -> None:
         st, meta = self._state, self.root / "meta"
         stats_rows = [
             {"episode_index": i, "stats": _jsonable_stats(s)} for i, s in enumerate(st.episode_stats)
@@ -550,7 +702,6 @@ class LeRobotWriter:
         tasks = [{"task_index": i, "task": t} for t, i in st.tasks.items()]
         _atomic_bytes(meta / "tasks.jsonl", _jsonl(tasks))
         self._write_info()
-        return indices
 
     # ----- v3.0: many episodes per parquet file, parquet metadata
 
@@ -601,12 +752,40 @@ class LeRobotWriter:
             self._state.file_tables.append(table)
             self._state.file_rows.append(self._episode_row(episode, p, stats))
             indices.append(index)
+        self._write_v30_meta()
+        return indices
+
+    def _write_v30_meta(self) -> None:
         self._write_v30_file()
         _atomic_table(self.root / "meta" / "tasks.parquet", _tasks_table(self._state.tasks))
         total = aggregate_stats(self._state.episode_stats)
         _atomic_bytes(self.root / "meta" / "stats.json", _json(_jsonable_stats(total)))
         self._write_info()
-        return indices
+
+
+def _read_json_object(path: Path) -> dict[str, Any]:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: cannot be read as JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise DataError(f"{path}: expected a JSON object")
+    return value
+
+
+def _read_rows(path: Path, n: int) -> list[dict[str, Any]]:
+    """The first n JSON lines of `path` (DataError when it has fewer)."""
+    try:
+        rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: cannot be read as JSON lines ({exc})") from None
+    if len(rows) < n:
+        raise DataError(f"{path}: lists {len(rows)} rows, meta/info.json commits {n}")
+    return rows[:n]
+
+
+def _stats_arrays(stats: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, np.ndarray]]:
+    return {k: {s: np.asarray(v) for s, v in st.items()} for k, st in stats.items()}
 
 
 def _tasks_table(tasks: Mapping[str, int]) -> pa.Table:
@@ -649,12 +828,15 @@ def _tasks_table(tasks: Mapping[str, int]) -> pa.Table:
 __all__ = [
     "IMAGE_KEYS",
     "IMAGE_SHAPE",
+    "PROVENANCE_PATH",
     "V21_DATA_PATH",
     "V30_DATA_PATH",
     "V30_EPISODES_PATH",
     "DatasetSpec",
     "LeRobotWriter",
     "aggregate_stats",
+    "check_dataset_root",
+    "dataset_kind",
     "features_of",
     "frame_schema",
 ]
