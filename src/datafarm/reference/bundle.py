@@ -18,7 +18,9 @@ A bundle is what `datafarm fit` writes and what the planner loads. Its layout (f
 `ReferenceModel.load` refuses a bundle of another ``format_version`` (`BundleVersionError`
 naming ``model.json``) and names any missing file (`DataError`). `ReferenceModel.save` is
 atomic: the files are written into a hidden temporary folder beside the destination, which is
-renamed into place only when complete, so a failed save leaves no partial bundle.
+renamed into place only when complete, so a failed save leaves no partial bundle. An existing
+destination is replaced only when it is a bundle (`check_bundle_out`: its model.json says kind
+"datafarm.ReferenceModel") or an empty folder; anything else is never deleted.
 
 Floats are written to JSON with Python's shortest round-trip repr, so a saved and re-loaded
 model gives bit-identical costs. Non-finite figures (an R^2 of a group that is constant on the
@@ -41,7 +43,8 @@ import torch
 from torch import Tensor
 
 from datafarm import __version__
-from datafarm.errors import BundleVersionError, DataError, InputError
+from datafarm.errors import BundleVersionError, DataError, InputError, OutputError
+from datafarm.jsonutil import check_output_dir
 from datafarm.jsonutil import json_safe as _json_safe
 from datafarm.reference.encoder import TrajectoryEncoder
 from datafarm.reference.gmm import GaussianMixtureModel, GMMConfig
@@ -57,6 +60,7 @@ STATS_FILE = "stats.json"
 METRICS_FILE = "metrics.json"
 BUNDLE_FILES = (MODEL_FILE, ENCODER_FILE, GMM_FILE, STATS_FILE, METRICS_FILE)
 PERCENTILE_KEYS = ("p50", "p90", "p99")
+KIND = "datafarm.ReferenceModel"
 
 
 # ---------------------------------------------------------------- configs <-> JSON
@@ -190,18 +194,21 @@ class ReferenceModel:
     def save(self, path: str | Path, overwrite: bool = False) -> Path:
         """Write the bundle folder ``path`` atomically (temporary folder beside it, then rename).
 
-        An existing ``path`` is replaced only with ``overwrite=True`` (InputError otherwise).
-        On any failure the temporary folder is removed and ``path`` is left as it was.
+        An existing ``path`` is replaced only with ``overwrite=True`` (InputError otherwise), and
+        only when it is a bundle (`check_bundle_out`). On any failure the temporary folder is
+        removed and ``path`` is left as it was.
         """
         dest = Path(path)
-        if dest.exists() and not overwrite:
-            raise InputError(f"{dest}: already exists (use overwrite=True, or --overwrite)")
-        dest.parent.mkdir(parents=True, exist_ok=True)
+        check_bundle_out(dest, overwrite)
         tmp = dest.parent / f".{dest.name}.tmp-{uuid.uuid4().hex[:12]}"
-        tmp.mkdir()
         try:
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            tmp.mkdir()
             self._write(tmp)
             _replace_dir(tmp, dest)
+        except OSError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise OutputError(f"{dest}: cannot write the bundle ({exc.strerror or exc})") from None
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -211,7 +218,7 @@ class ReferenceModel:
         """Write the five bundle files into ``folder``."""
         meta = {
             "format_version": FORMAT_VERSION,
-            "kind": "datafarm.ReferenceModel",
+            "kind": KIND,
             "datafarm_version": self.provenance.get("datafarm_version", __version__),
             "created": self.provenance.get("created"),
             "provenance": self.provenance,
@@ -255,7 +262,7 @@ class ReferenceModel:
             train_config = EncoderTrainConfig.from_dict(configs["encoder"])
             parts = _load_stats(root / STATS_FILE)
             model = cls(
-                GaussianMixtureModel.load(root / GMM_FILE),
+                _load_gmm(root / GMM_FILE),
                 _load_encoder(root / ENCODER_FILE, train_config),
                 *parts,
                 configs=configs,
@@ -275,16 +282,77 @@ class ReferenceModel:
         )
 
 
+# What each part of stats.json holds, for the message when it is malformed.
+_STATS_PARTS: dict[str, tuple[Any, str]] = {
+    "channel_stats": (ChannelStats, "an object with 'mean' and 'std', 28 numbers each"),
+    "descriptor_norm": (
+        DescriptorNorm,
+        "an object with the 113 descriptor 'names', 'center', 'scale', 'weight'",
+    ),
+    "latent": (LatentGaussian, "an object with 'mu' (d numbers) and 'Sigma' (d x d, positive definite)"),
+}
+
+
 def _load_stats(path: Path) -> tuple[ChannelStats, DescriptorNorm, LatentGaussian]:
     d = _read_json(path)
+    parts = []
+    for key, (cls, expected) in _STATS_PARTS.items():
+        value = _field(d, key, path)
+        try:
+            if not isinstance(value, dict):
+                raise TypeError
+            parts.append(cls.from_dict(value))
+        except InputError as exc:  # a message of ours: it says what is wrong
+            raise DataError(f"{path}: field {key!r} is malformed ({exc}); expected {expected}") from None
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise DataError(f"{path}: field {key!r} is malformed; expected {expected}") from None
+    return parts[0], parts[1], parts[2]
+
+
+def _load_gmm(path: Path) -> GaussianMixtureModel:
+    """p_conf from gmm.npz; a file that is no plain .npz of arrays (corrupted, truncated,
+    another tool's, one holding pickled objects) is a DataError naming it."""
     try:
-        return (
-            ChannelStats.from_dict(_field(d, "channel_stats", path)),
-            DescriptorNorm.from_dict(_field(d, "descriptor_norm", path)),
-            LatentGaussian.from_dict(_field(d, "latent", path)),
+        return GaussianMixtureModel.load(path)
+    except DataError as exc:
+        if "pickle" not in str(exc):
+            raise
+    except Exception:  # zipfile.BadZipFile, EOFError, ...: where reading stopped
+        pass
+    raise DataError(
+        f"{path}: not the GMM parameters `datafarm fit` writes (an .npz of the arrays weights, "
+        "means, precisions_cholesky); the file is corrupted or foreign: refit with `datafarm fit`"
+    )
+
+
+def check_bundle_out(path: Path, overwrite: bool) -> bool:
+    """Whether saving at `path` replaces something (checked before any work starts). `path`
+    must be new or, with `overwrite`, an empty folder or a bundle datafarm wrote (model.json of
+    kind "datafarm.ReferenceModel"); InputError for an existing folder without `overwrite`,
+    OutputError for a file, an unwritable place or (with `overwrite`) a folder holding anything
+    but a bundle, which is never deleted."""
+    check_output_dir(path)
+    if not path.exists():
+        return False
+    if not overwrite:
+        raise InputError(f"{path}: already exists (--overwrite replaces a ReferenceModel bundle)")
+    if not any(path.iterdir()):
+        return True
+    if not _is_bundle(path):
+        found = ", ".join(sorted(p.name for p in path.iterdir())[:3])
+        raise OutputError(
+            f"{path}: is not a ReferenceModel bundle (found {found}); it is never replaced, "
+            "--overwrite or not: remove it yourself or choose another --out"
         )
-    except (KeyError, TypeError, ValueError) as exc:
-        raise DataError(f"{path}: malformed statistics ({exc})") from None
+    return True
+
+
+def _is_bundle(path: Path) -> bool:
+    try:
+        meta = json.loads((path / MODEL_FILE).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get("kind") == KIND
 
 
 def _load_encoder(path: Path, config: EncoderTrainConfig) -> TrajectoryEncoder:
@@ -326,6 +394,7 @@ __all__ = [
     "BUNDLE_FILES",
     "FORMAT_VERSION",
     "ReferenceModel",
+    "check_bundle_out",
     "check_percentiles",
     "configs_to_dict",
     "latent_config_from_dict",

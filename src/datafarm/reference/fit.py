@@ -43,7 +43,7 @@ from rich.table import Table
 
 from datafarm import __version__
 from datafarm.errors import ConfigError, DataError, InputError
-from datafarm.reference.bundle import ReferenceModel, configs_to_dict
+from datafarm.reference.bundle import ReferenceModel, check_bundle_out, configs_to_dict
 from datafarm.reference.episode import F_HZ, Episode, resample
 from datafarm.reference.gmm import (
     MOVING_SPEED_THRESHOLD,
@@ -404,8 +404,9 @@ def fit_reference(
     """
     t_start = time.perf_counter()
     out = Path(out_dir)
-    if out.exists() and not overwrite:
-        raise InputError(f"{out}: already exists (pass --overwrite to replace it)")
+    # before any reading or fitting: a file, an unwritable place, a folder that is no bundle
+    # (the reference itself, say) are refused, --overwrite or not
+    replaces = check_bundle_out(out, overwrite)
     enc_cfg = replace(encoder_config or schedule_config(schedule, seed), seed=seed)
     gmm_cfg = replace(gmm_config or GMMConfig(), seed=seed)
     latent_cfg = replace(latent_config or LatentConfig(crops=enc_cfg.crop_spec()), seed=seed)
@@ -440,7 +441,7 @@ def fit_reference(
         metrics=metrics,
         v_grip=metrics["v_grip"]["value"],
     )
-    model.save(out, overwrite=overwrite)
+    model.save(out, overwrite=replaces)
     console.print(figures_table(metrics))
     console.print(f"saved {out} ({provenance['fit_wall_s']:.1f} s)")
     return model

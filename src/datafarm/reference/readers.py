@@ -30,6 +30,7 @@ import importlib
 import itertools
 import json
 import logging
+import math
 from collections.abc import Generator, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -156,15 +157,18 @@ def load_info(root: str | Path) -> LeRobotInfo:
     features = _info_field(info, "features", where)
     if not isinstance(features, dict):
         raise DataError(f"{where}: field 'features' must be an object")
-    fps = float(_info_field(info, "fps", where))
-    if not fps > 0:
-        raise DataError(f"{where}: field 'fps' must be positive, got {fps}")
+    fps = _info_field(info, "fps", where)
+    if isinstance(fps, bool) or not isinstance(fps, int | float) or not math.isfinite(fps) or fps <= 0:
+        raise DataError(f"{where}: field 'fps' must be a positive number of frames per second, got {fps!r}")
+    chunks_size = info.get("chunks_size", 1000)
+    if isinstance(chunks_size, bool) or not isinstance(chunks_size, int) or chunks_size <= 0:
+        raise DataError(f"{where}: field 'chunks_size' must be a positive integer, got {chunks_size!r}")
     return LeRobotInfo(
         root=root,
         version=version,
-        fps=fps,
+        fps=float(fps),
         data_path=str(_info_field(info, "data_path", where)),
-        chunks_size=int(info.get("chunks_size", 1000)),
+        chunks_size=chunks_size,
         features=features,
         source_prefix=info.get("datafarm_source"),
     )
