@@ -2,19 +2,23 @@
 
 Each verb is a thin wrapper: it parses options and calls a function of its pipeline
 stage. Errors that a user caused (`DatafarmError`) become a one-line message on stderr
-and exit code 2; nothing half-written is left behind (writers rename temporary files).
+and exit code 2 (`--debug` shows the traceback); nothing half-written is left behind (writers
+rename temporary files). Options and the output folder are checked before a progress bar is
+drawn or any work starts. Ctrl-C is one line and exit code 130.
 """
 
 from __future__ import annotations
 
 import re
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import typer
 
 from datafarm import __version__
-from datafarm.errors import DatafarmError, InputError
+from datafarm.errors import DatafarmError, InputError, RunInterruptedError
 
 app = typer.Typer(
     name="datafarm",
@@ -36,8 +40,22 @@ def main(
     version: bool = typer.Option(
         False, "--version", callback=_version, is_eager=True, help="Print the version."
     ),
+    debug: bool = typer.Option(False, "--debug", help="Show the traceback of an error."),
 ) -> None:
     """datafarm: generate, align, record and score robot demonstrations."""
+    _DEBUG[0] = debug
+
+
+_DEBUG = [False]
+
+
+@contextmanager
+def _interruptible(what: str) -> Iterator[None]:
+    """Ctrl-C inside as `RunInterruptedError` (one line, exit 130) unless the stage said more itself."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise RunInterruptedError(f"{what}: interrupted") from None
 
 
 reference_app = typer.Typer(
@@ -58,13 +76,15 @@ def reference_synth(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 
     from datafarm.errors import InputError
+    from datafarm.export.lerobot import check_dataset_root
     from datafarm.reference.synthetic import build_corpus
 
     versions = {"v21": "v2.1", "v30": "v3.0"}
     if fmt not in versions:
         raise InputError(f"--format must be one of {sorted(versions)}, got {fmt!r}")
+    check_dataset_root(Path(out), overwrite)
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns) as bar:
+    with _interruptible(f"{out}: synthesizing the corpus"), Progress(*columns) as bar:
         task = bar.add_task("synthesizing episodes", total=episodes)
         summary = build_corpus(
             Path(out),
@@ -102,7 +122,9 @@ def fit(
     seed: int = typer.Option(0, "--seed", help="Seed of the split, the GMM, the encoder and the latent fit."),
     max_episodes: int | None = typer.Option(None, "--max-episodes", min=3, help="Read at most N episodes."),
     skip_invalid: bool = typer.Option(False, "--skip-invalid", help="Skip (and count) invalid episodes."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a bundle already at --out."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace a bundle already at --out (never anything else)."
+    ),
 ) -> None:
     """Fit the reference models (p_conf, E_phi, N(mu, Sigma)) and save a ReferenceModel bundle."""
     from datafarm.reference.fit import SCHEDULES, fit_reference
@@ -111,10 +133,11 @@ def fit(
         from datafarm.errors import InputError
 
         raise InputError(f"--schedule must be one of {list(SCHEDULES)}, got {schedule!r}")
-    fit_reference(
-        reference, out, schedule, seed, max_episodes,  # type: ignore[arg-type]
-        skip_invalid=skip_invalid, overwrite=overwrite,
-    )  # fmt: skip
+    with _interruptible(f"fitting {out}"):
+        fit_reference(
+            reference, out, schedule, seed, max_episodes,  # type: ignore[arg-type]
+            skip_invalid=skip_invalid, overwrite=overwrite,
+        )  # fmt: skip
 
 
 @app.command("generate")
@@ -132,32 +155,51 @@ def generate_cmd(
     ),
     no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
     max_attempts: int | None = typer.Option(None, "--max-attempts", min=1, help="Seeds to try (4 n)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset already at --out."),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace a dataset datafarm wrote at --out (never anything else)."
+    ),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes running attempts side by side."),
 ) -> None:
-    """Generate demonstrations: scene -> TAMP plan -> MuJoCo execution -> rubric -> LeRobot dataset."""
+    """Generate demonstrations: scene -> TAMP plan -> MuJoCo execution -> rubric -> LeRobot dataset.
+
+    An interrupted run is resumed by the same command: it keeps the episodes committed at --out
+    and goes on to --n (different settings are refused, naming them).
+    """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
     from rich.table import Table
 
-    from datafarm.pipeline.alignment import check_mode
     from datafarm.pipeline.generate import generate
 
-    check_mode(mode, model is not None)  # before the progress bar opens
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns) as bar:
-        job = bar.add_task(f"{task} ({mode}): successes", total=n)
+    bar = Progress(*columns)
+    job = bar.add_task(f"{task} ({mode}): successes", total=n)
+    started: list[bool] = []
 
-        def on_attempt(done: int, tried: int, rec: object) -> None:
-            bar.update(job, completed=done, description=f"{task} ({mode}): {tried} tried, successes")
+    def on_start(found: int) -> None:  # every option and --out checked: the bar may open
+        if found:
+            typer.echo(f"resuming {out}: found {found} of {n} demonstrations")
+        bar.update(job, completed=found)
+        bar.start()
+        started.append(True)
 
-        summary = generate(
-            task, mode, n, seed, out, fmt, model, images=not no_images, progress=on_attempt,
-            max_attempts=max_attempts, overwrite=overwrite, workers=workers,
-        )  # fmt: skip
+    def on_attempt(done: int, tried: int, rec: object) -> None:
+        bar.update(job, completed=done, description=f"{task} ({mode}): {tried} tried, successes")
+
+    try:
+        with _interruptible(f"{out}: generating"):
+            summary = generate(
+                task, mode, n, seed, out, fmt, model, images=not no_images, progress=on_attempt,
+                max_attempts=max_attempts, overwrite=overwrite, workers=workers, on_start=on_start,
+            )  # fmt: skip
+    finally:
+        if started:
+            bar.stop()
     table = Table(title=f"datafarm generate {task} --mode {mode} -> {summary.root}")
     table.add_column("item")
     table.add_column("value", justify="right")
+    if summary.found:
+        table.add_row("found (resumed)", str(summary.found))
     table.add_row("successes", f"{summary.successes} / {len(summary.attempts)} attempts")
     for reason, count in sorted(summary.failures.items()):
         table.add_row(f"failed: {reason}", str(count))
@@ -289,9 +331,17 @@ def demo_cmd(
 
 
 def run() -> None:
-    """Console-script entry point: run the app, turning DatafarmError into one line and exit 2."""
+    """Console-script entry point: run the app, turning DatafarmError into one line and exit 2
+    (RunInterruptedError: exit 130); with --debug the traceback is shown instead."""
     try:
         app()
+    except RunInterruptedError as exc:
+        if _DEBUG[0]:
+            raise
+        print(f"datafarm: {exc}", file=sys.stderr)
+        sys.exit(130)
     except DatafarmError as exc:
+        if _DEBUG[0]:
+            raise
         print(f"datafarm: error: {exc}", file=sys.stderr)
         sys.exit(2)

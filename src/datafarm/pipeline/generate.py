@@ -23,6 +23,17 @@ wall time when it ran there, and committing). The run configuration is saved bes
 the dataset as `DIR/meta/datafarm.json` (the writer's provenance file) and the per-attempt log
 as `DIR/meta/generate_log.jsonl`.
 
+Resuming: the dataset is marked incomplete (`"complete": false` in `meta/datafarm.json`, not in
+`info.json`, which LeRobot readers check) until the run ends. The same command on a dataset it
+left behind (killed, interrupted, out of disk) resumes it: the settings that decide its content
+(`RESUME_FIELDS`, the planner configuration, datafarm's version) must be those it was started
+with (otherwise DataError naming the fields), the episodes `meta/info.json` commits are kept,
+what an interrupted commit wrote beyond them is dropped (`LeRobotWriter(resume=True)`), the
+alignment records and the log are cut to match, and the run continues with the seed after the
+last one logged, to `n` successes in all. Every episode's alignment record is written before
+the episode is committed, so a committed episode always has one. A run that has committed no
+episode yet is restarted under any settings. Ctrl-C raises `RunInterruptedError` (exit 130).
+
 Modes (`datafarm.pipeline.alignment`): `raw`, the three ablations and `datafarm`; every mode but
 `raw` needs `model` (a `ReferenceModel` bundle), which `raw` uses only to fill in the alignment
 record. Each written episode's alignment record goes to `DIR/meta/alignment.jsonl` (one JSON
@@ -35,6 +46,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Generator, Mapping, Sequence
@@ -46,8 +58,15 @@ from typing import Any
 import numpy as np
 
 from datafarm import __version__
-from datafarm.errors import ConfigError, DataError, DatafarmError, InputError
-from datafarm.export.lerobot import DatasetSpec, LeRobotWriter, PreparedEpisode, prepare_episode
+from datafarm.errors import ConfigError, DataError, DatafarmError, InputError, RunInterruptedError
+from datafarm.export.lerobot import (
+    PROVENANCE_PATH,
+    DatasetSpec,
+    LeRobotWriter,
+    PreparedEpisode,
+    check_dataset_root,
+    prepare_episode,
+)
 from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import (
     MODES,
@@ -69,6 +88,9 @@ log = logging.getLogger(__name__)
 
 FORMATS = {"v21": "v2.1", "v30": "v3.0"}
 STAGES = ("plan", "execute", "render", "write")
+# GenerateConfig fields that decide a dataset's content: a resumed run must share them
+# (n, max_attempts and workers may change: the dataset holds the first successes in seed order).
+RESUME_FIELDS = ("task", "mode", "seed", "fmt", "images", "model")
 
 
 @dataclass(frozen=True)
@@ -98,7 +120,7 @@ class GenerateConfig:
         if self.workers < 1:
             raise InputError(f"--workers must be >= 1, got {self.workers}")
         if self.max_attempts is not None and self.max_attempts < self.n:
-            raise ConfigError(f"max_attempts ({self.max_attempts}) must be >= n ({self.n})")
+            raise ConfigError(f"--max-attempts ({self.max_attempts}) must be >= --n ({self.n})")
 
     @property
     def attempts(self) -> int:
@@ -130,6 +152,7 @@ class GenerateSummary:
     attempts: tuple[AttemptRecord, ...]
     wall_seconds: float
     stage_seconds: dict[str, float] = field(default_factory=dict)
+    found: int = 0  # episodes the dataset already held (a resumed run); `successes` are this run's
 
     def per_demo(self) -> dict[str, float]:
         """Seconds per successful demonstration, per stage (all attempts' time charged)."""
@@ -266,8 +289,11 @@ _WORKER: dict[str, Any] = {}
 def _init_worker(
     task: str, mode: str, model: str | None, planner: PlannerConfig | None, spec: DatasetSpec, images: bool
 ) -> None:
+    import signal
+
     import torch
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops us
     torch.set_num_threads(1)  # one core per worker
     reference = ReferenceModel.load(model) if model is not None else None
     _WORKER.update(
@@ -322,7 +348,119 @@ def _provenance(cfg: GenerateConfig, planner: PlannerConfig) -> dict[str, Any]:
         "command": "generate",
         "config": asdict(cfg),
         "planner": json.loads(json.dumps(asdict(planner), default=str)),
+        "complete": False,
     }
+
+
+# ---------------------------------------------------------------- resuming
+
+_OPTION_NAMES = {"fmt": "--format", "images": "images (--no-images)"}
+
+
+def _read_json_object(path: Path) -> dict[str, Any]:
+    try:
+        value = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DataError(f"{path}: cannot be read as JSON ({exc})") from None
+    if not isinstance(value, dict):
+        raise DataError(f"{path}: expected a JSON object")
+    return value
+
+
+def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """The settings in which this run's provenance `new` differs from the dataset's `old`."""
+    diffs = []
+    before, now = old.get("config") or {}, new["config"]
+    for key in RESUME_FIELDS:
+        a, b = before.get(key), now[key]
+        if key == "model" and a is not None and b is not None:
+            a, b = str(Path(a).resolve()), str(Path(b).resolve())
+        if a != b:
+            diffs.append(f"{_OPTION_NAMES.get(key, '--' + key)} ({a!r} there, {b!r} now)")
+    p_old, p_new = old.get("planner") or {}, new["planner"]
+    diffs += [f"planner.{k}" for k in sorted(set(p_old) | set(p_new)) if p_old.get(k) != p_new.get(k)]
+    if old.get("datafarm_version") != new["datafarm_version"]:
+        diffs.append(
+            f"datafarm version ({old.get('datafarm_version')!r} there, {new['datafarm_version']!r} now)"
+        )
+    return diffs
+
+
+def _open_dataset(
+    root: Path, spec: DatasetSpec, provenance: dict[str, Any], overwrite: bool
+) -> LeRobotWriter:
+    """This run's writer: a new dataset, the one at `root` replaced (`overwrite`), or resumed."""
+    kind = check_dataset_root(root, overwrite=True)  # OutputError: a file, unwritable, not ours
+    if kind != "datafarm" or overwrite:
+        return LeRobotWriter(root, spec, overwrite=overwrite, provenance=provenance)
+    old = _read_json_object(root / PROVENANCE_PATH)
+    if old.get("command") != "generate":
+        raise DataError(
+            f"{root}: holds a dataset `datafarm generate` did not write ({PROVENANCE_PATH} says "
+            f"command {old.get('command')!r}); --overwrite replaces it"
+        )
+    info = root / "meta" / "info.json"
+    committed = int(_read_json_object(info).get("total_episodes", 0)) if info.is_file() else 0
+    diffs = _differences(old, provenance)
+    if diffs and committed:
+        raise DataError(
+            f"{root}: holds {committed} demonstrations generated with other settings: "
+            f"{'; '.join(diffs)}; run with those to resume it, or pass --overwrite"
+        )
+    return LeRobotWriter(root, spec, overwrite=bool(diffs), resume=not diffs, provenance=provenance)
+
+
+def _json_lines(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """(line, object) for each line of `path` that parses (a kill can cut the last one short)."""
+    if not path.is_file():
+        return []
+    out = []
+    for line in path.read_text().splitlines():
+        try:
+            obj = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(obj, dict):
+            out.append((line, obj))
+    return out
+
+
+def _write_lines_atomic(path: Path, lines: Sequence[str]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text("".join(line + "\n" for line in lines))
+    os.replace(tmp, path)
+
+
+def _reconcile_run_files(meta: Path, committed: int) -> int | None:
+    """Cut `alignment.jsonl` and `generate_log.jsonl` to the `committed` episodes (records of an
+    interrupted commit dropped; a committed success whose log line was lost gets one back);
+    returns the last seed tried (None: none)."""
+    records: dict[int, tuple[str, dict[str, Any]]] = {}
+    for line, obj in _json_lines(meta / "alignment.jsonl"):
+        if isinstance(obj.get("episode_index"), int) and obj["episode_index"] < committed:
+            records.setdefault(obj["episode_index"], (line, obj))
+    if len(records) != committed:
+        raise DataError(
+            f"{meta / 'alignment.jsonl'}: records {len(records)} of the {committed} committed episodes"
+        )
+    log = [
+        (line, obj) for line, obj in _json_lines(meta / "generate_log.jsonl")
+        if isinstance(obj.get("seed"), int)
+        and (obj.get("outcome") != "success" or (obj.get("episode_index") or 0) < committed)
+    ]  # fmt: skip
+    logged = {obj.get("episode_index") for _, obj in log if obj.get("outcome") == "success"}
+    for index, (_, obj) in records.items():
+        if index not in logged:
+            lost = AttemptRecord(int(obj["seed"]), "success", "log line lost in an interruption",
+                                 dict.fromkeys(STAGES, 0.0), episode_index=index)  # fmt: skip
+            log.append((json.dumps(asdict(lost)), asdict(lost)))
+    log.sort(key=lambda item: item[1]["seed"])
+    _write_lines_atomic(meta / "alignment.jsonl", [records[i][0] for i in sorted(records)])
+    _write_lines_atomic(meta / "generate_log.jsonl", [line for line, _ in log])
+    return max((obj["seed"] for _, obj in log), default=None)
+
+
+# ---------------------------------------------------------------- the run
 
 
 def generate(
@@ -340,6 +478,7 @@ def generate(
     planner: PlannerConfig | None = None,
     workers: int = 1,
     background_encoding: bool = True,
+    on_start: Callable[[int], None] | None = None,
 ) -> GenerateSummary:
     """Generate `n` successful demonstrations of `task` into the LeRobot dataset at `out`.
 
@@ -349,15 +488,16 @@ def generate(
     workers: processes that run attempts side by side (`_outcomes`; 1: all in this process).
     Outcomes are committed in seed order whichever worker finished first, so the dataset holds
     the first `n` successes in seed order, as with one worker.
-    progress(successes, attempts, record) is called after every attempt. Raises InputError /
-    ConfigError on bad options (before anything is written) and DataError when `out` already
-    holds a dataset and `overwrite` is False.
+    A dataset this function left unfinished at `out` is resumed (the module docstring);
+    `overwrite` replaces a dataset datafarm wrote instead. on_start(found) is called once every
+    check has passed, with the episodes found there (0 for a new dataset), before the first
+    attempt; progress(successes, attempts, record) after every attempt (successes include the
+    found ones, attempts are this run's). Raises InputError / ConfigError / OutputError on bad
+    options or output folders and DataError on a dataset that cannot be resumed (before
+    anything is written), RunInterruptedError on Ctrl-C.
     """
-    check_mode(mode, model is not None)
     cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers)
-    reference = ReferenceModel.load(model) if model is not None else None
-    hooks = planner_hooks(mode, reference, planner)
-    pcfg = hooks.planner
+    check_mode(mode, model is not None)
     seeds = generation_seeds(cfg.attempts, seed)  # InputError if they would reach evaluation seeds
     spec = DatasetSpec(
         version=FORMATS[fmt],  # type: ignore[arg-type]
@@ -366,35 +506,76 @@ def generate(
         source_prefix="datafarm",
     )
     root = Path(out)
-    writer = LeRobotWriter(root, spec, overwrite=overwrite, provenance=_provenance(cfg, pcfg))
+    check_dataset_root(root, overwrite=True)  # a file, unwritable or not ours: before the model loads
+    reference = ReferenceModel.load(model) if model is not None else None
+    hooks = planner_hooks(mode, reference, planner)
+    provenance = _provenance(cfg, hooks.planner)
+    writer = _open_dataset(root, spec, provenance, overwrite)
+    found = writer.total_episodes
+    last = _reconcile_run_files(root / "meta", found)
+    remaining = [s for s in seeds if last is None or s > last]
+    if on_start is not None:
+        on_start(found)
     start = time.perf_counter()
-    records: list[AttemptRecord] = []
-    successes = 0
-    log_path = root / "meta" / "generate_log.jsonl"
+    try:
+        records = _run(writer, cfg, remaining, hooks, reference, planner, background_encoding, progress)
+    except KeyboardInterrupt:
+        raise RunInterruptedError(
+            f"{root}: interrupted with {writer.total_episodes} of {n} demonstrations committed; "
+            "run the same command again to resume"
+        ) from None
+    writer.write_provenance(provenance | {"complete": True})
+    failures = Counter(r.outcome for r in records if r.outcome != "success")
+    stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
+    successes = sum(r.outcome == "success" for r in records)
+    return GenerateSummary(
+        task, mode, root, successes, dict(failures), tuple(records), time.perf_counter() - start, stages,
+        found=found,
+    )  # fmt: skip
 
+
+def _run(
+    writer: LeRobotWriter,
+    cfg: GenerateConfig,
+    seeds: Sequence[int],
+    hooks: PlannerHooks,
+    reference: ReferenceModel | None,
+    planner: PlannerConfig | None,
+    background_encoding: bool,
+    progress: Callable[[int, int, AttemptRecord], None] | None,
+) -> list[AttemptRecord]:
+    """Run attempts over `seeds` and commit them in seed order until the dataset holds `cfg.n`
+    episodes; returns this run's attempt records."""
+    task, mode, spec, images, meta = cfg.task, cfg.mode, writer.spec, cfg.images, writer.root / "meta"
+    records: list[AttemptRecord] = []
+    successes = writer.total_episodes
+    if successes >= cfg.n or not seeds:
+        return records
     encoder = ThreadPoolExecutor(1, "datafarm-encode") if background_encoding and cfg.workers == 1 else None
 
     def run_here(s: int) -> AttemptOutcome:
         return attempt(task, s, spec, images, hooks, mode, reference, encoder=encoder)
 
-    outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, model, planner, spec, images))
+    outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, cfg.model, planner, spec, images))
     pending: AttemptOutcome | None = None  # a success still encoding in the background
-    with log_path.open("w") as log_file, (root / "meta" / "alignment.jsonl").open("w") as align_file:
+    with (
+        (meta / "generate_log.jsonl").open("a") as log_file,
+        (meta / "alignment.jsonl").open("a") as align_file,
+    ):
 
         def commit(out_s: AttemptOutcome) -> None:
             nonlocal successes
             rec = out_s.record
             if out_s.prepared is not None:
                 t0 = time.perf_counter()
+                index = writer.total_episodes  # its record goes first: a committed episode has one
+                _append_line(align_file, json.dumps((out_s.alignment or {}) | {"episode_index": index}))
                 (index,) = writer.add_prepared([out_s.prepared])
                 seconds = rec.seconds | {"write": rec.seconds["write"] + time.perf_counter() - t0}
                 rec = dataclasses.replace(rec, episode_index=index, seconds=seconds)
-                align_file.write(json.dumps((out_s.alignment or {}) | {"episode_index": index}) + "\n")
-                align_file.flush()
             records.append(rec)
             successes += rec.outcome == "success"
-            log_file.write(json.dumps(asdict(rec)) + "\n")
-            log_file.flush()
+            _append_line(log_file, json.dumps(asdict(rec)))
             if rec.outcome != "success":
                 log.info("seed %d: %s: %s", rec.seed, rec.outcome, rec.detail)
             if progress is not None:
@@ -409,7 +590,7 @@ def generate(
                     pending = out_s
                 else:
                     commit(out_s)
-                if successes + (pending is not None) >= n:
+                if successes + (pending is not None) >= cfg.n:
                     break
             if pending is not None:
                 commit(_finish_encoding(pending))
@@ -418,8 +599,10 @@ def generate(
             outcomes.close()
             if encoder is not None:
                 encoder.shutdown(wait=True, cancel_futures=True)
-    failures = Counter(r.outcome for r in records if r.outcome != "success")
-    stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
-    return GenerateSummary(
-        task, mode, root, successes, dict(failures), tuple(records), time.perf_counter() - start, stages
-    )
+    return records
+
+
+def _append_line(fh: Any, line: str) -> None:
+    fh.write(line + "\n")
+    fh.flush()
+    os.fsync(fh.fileno())
