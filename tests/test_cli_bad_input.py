@@ -24,6 +24,8 @@ import pytest
 
 from datafarm import cli
 from datafarm.export.lerobot import LeRobotWriter
+from datafarm.pipeline.generate import GenerateConfig, _provenance
+from datafarm.planning.tamp import PlannerConfig
 from datafarm.reference.synthetic import build_corpus
 from tests.export.test_lerobot import make_episode
 from tests.reference.test_bundle import _model
@@ -56,8 +58,7 @@ def world(tmp_path_factory: pytest.TempPathFactory) -> World:
     user_dir.mkdir()
     (user_dir / "thesis.tex").write_text("mine\n")
     partial = root / "partial"
-    config = {"task": "plate", "mode": "raw", "seed": 0, "fmt": "v21", "images": False, "model": None}
-    prov = {"command": "generate", "config": config, "planner": {}, "complete": False}
+    prov = _provenance(GenerateConfig("plate", images=False), PlannerConfig())
     writer = LeRobotWriter(partial, provenance=prov)
     writer.add_episode(make_episode(np.random.default_rng(0), 0))
     return World(root, corpus, bundle, a_file, user_dir, partial)
@@ -246,11 +247,13 @@ CASES: list[Case] = [
      ("user: is not empty and holds no dataset (found thesis.tex)",), "ours"),
     ("generate: --out holds the reference corpus",
      lambda w, s: ["generate", "--task", "plate", "--out", str(w.corpus)],
-     ("corpus: holds a dataset `datafarm generate` did not write", "command None", "--overwrite replaces it"),
+     ("corpus: holds a dataset `datafarm generate` did not write (meta/datafarm.json: the synthetic "
+      "reference corpus); --overwrite replaces it",),
      "ours"),
     ("generate: resume with other settings",
      lambda w, s: ["generate", "--task", "tray", "--no-images", "--out", str(w.partial)],
-     ("partial: holds 1 demonstrations generated with other settings: --task ('plate' there, 'tray' now)",),
+     ("partial: holds 1 demonstrations generated with other settings: --task ('plate' there, 'tray' now); "
+      "run with those to resume it, or pass --overwrite",),
      "ours"),
     # ---- generate: --model
     ("generate: --model missing",

@@ -395,9 +395,10 @@ def _open_dataset(
         return LeRobotWriter(root, spec, overwrite=overwrite, provenance=provenance)
     old = _read_json_object(root / PROVENANCE_PATH)
     if old.get("command") != "generate":
+        what = "the synthetic reference corpus" if old.get("synthetic") else f"command {old.get('command')!r}"
         raise DataError(
-            f"{root}: holds a dataset `datafarm generate` did not write ({PROVENANCE_PATH} says "
-            f"command {old.get('command')!r}); --overwrite replaces it"
+            f"{root}: holds a dataset `datafarm generate` did not write ({PROVENANCE_PATH}: {what}); "
+            "--overwrite replaces it"
         )
     info = root / "meta" / "info.json"
     committed = int(_read_json_object(info).get("total_episodes", 0)) if info.is_file() else 0
@@ -405,7 +406,8 @@ def _open_dataset(
     if diffs and committed:
         raise DataError(
             f"{root}: holds {committed} demonstrations generated with other settings: "
-            f"{'; '.join(diffs)}; run with those to resume it, or pass --overwrite"
+            f"{'; '.join(diffs[:5])}{f'; and {len(diffs) - 5} more' if len(diffs) > 5 else ''}; "
+            "run with those to resume it, or pass --overwrite"
         )
     return LeRobotWriter(root, spec, overwrite=bool(diffs), resume=not diffs, provenance=provenance)
 
