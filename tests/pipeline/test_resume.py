@@ -128,46 +128,49 @@ def _wait_for(root: Path, proc: subprocess.Popen[str], episodes: int, timeout: f
 
 @pytest.mark.slow
 def test_killed_and_interrupted_runs_resume_to_n(tmp_path: Path) -> None:
-    """`datafarm generate --task tray --n 3`: SIGKILL right after its first commit, SIGINT right
+    """`datafarm generate --task tray --n 4`: SIGKILL right after its first commit, SIGINT right
     after the resumed run's next one, then a third run to the end; each run keeps what the last
-    committed and the dataset holds 3 distinct episodes in seed order, each read back whole."""
+    committed and the dataset holds 4 distinct episodes in seed order, each read back whole.
+    (n = 4: with background encoding a success is committed when the next attempt is done, so
+    a resumed run's last two commits come together; the SIGINT must find the run still going.)"""
     from datafarm.reference.readers import read_episodes
 
-    root = tmp_path / "d"
-    proc = _start(root, 3)
+    root, N = tmp_path / "d", 4
+    proc = _start(root, N)
     _wait_for(root, proc, 1)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     assert _provenance(root)["complete"] is False
     killed_at = _committed(root)
 
-    proc = _start(root, 3)
+    proc = _start(root, N)
     _wait_for(root, proc, killed_at + 1)
+    assert _committed(root) < N  # still running
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    assert f"resuming {root}: found {killed_at} of 3 demonstrations" in out
+    assert proc.returncode == 130, (killed_at, _committed(root), out, err)
+    assert f"resuming {root}: found {killed_at} of {N} demonstrations" in out
     interrupted_at = _committed(root)
     lines = [line for line in err.splitlines() if line.strip()]
-    assert lines == [f"datafarm: {root}: interrupted with {interrupted_at} of 3 demonstrations committed; "
+    assert lines == [f"datafarm: {root}: interrupted with {interrupted_at} of {N} demonstrations committed; "
                      "run the same command again to resume"]  # fmt: skip
     assert "Traceback" not in err
 
-    proc = _start(root, 3)
+    proc = _start(root, N)
     out, err = proc.communicate(timeout=600)
     assert proc.returncode == 0, err
-    assert f"found {interrupted_at} of 3 demonstrations" in out
+    assert f"found {interrupted_at} of {N} demonstrations" in out
     assert _provenance(root)["complete"] is True
 
     eps = list(read_episodes(root))
     info = json.loads((root / "meta" / "info.json").read_text())
-    assert len(eps) == info["total_episodes"] == 3
+    assert len(eps) == info["total_episodes"] == N
     assert sum(e.num_frames for e in eps) == info["total_frames"]
     align = [json.loads(line) for line in (root / "meta" / "alignment.jsonl").read_text().splitlines()]
-    assert [a["episode_index"] for a in align] == [0, 1, 2]
+    assert [a["episode_index"] for a in align] == list(range(N))
     seeds = [a["seed"] for a in align]
     assert seeds == sorted(set(seeds))  # no episode twice, in seed order
     log = [json.loads(line) for line in (root / "meta" / "generate_log.jsonl").read_text().splitlines()]
     assert [r["seed"] for r in log] == sorted({r["seed"] for r in log})  # every seed tried once
     assert [r["seed"] for r in log if r["outcome"] == "success"] == seeds
-    assert [r["episode_index"] for r in log if r["outcome"] == "success"] == [0, 1, 2]
+    assert [r["episode_index"] for r in log if r["outcome"] == "success"] == list(range(N))
