@@ -27,6 +27,10 @@ c_traj before retiming.
 4. TOPP-RA (`toppra`, time-optimal under the same velocity and acceleration limits, at rest at
    both ends) on the same paths: its duration over ours, both results' c_traj at 15 Hz, their
    peak limit ratios at the control timestep, and its compute time per segment against ours.
+5. The successive-halving schedule (`RetimeConfig(schedule="halving")`, `HALVING`: all 16
+   candidates for 300 iterations, the best 4 per stroke for up to 200 more, stopping once all
+   have plateaued) against the paper's: time ratio, c_traj of the selected candidates (mean
+   and max ratio per stroke), boundary speeds and limit ratios.
 
 The cost: ``--model PATH`` loads a `ReferenceModel` bundle; without it a tiny model is trained
 here (the paper's encoder architecture, 20 training steps on 40 synthetic teleoperation
@@ -199,6 +203,10 @@ def summary(out: list[RetimedStroke]) -> dict[str, float]:
     }
 
 
+# The schedule measured against the paper's (section 5 of the docstring).
+HALVING = RetimeConfig(schedule="halving", stage_iterations=(300, 200), stage_keep=(16, 4))
+
+
 def run(quick: bool = False, model_path: str | None = None, threads: int = THREADS) -> dict[str, Any]:
     previous = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -243,6 +251,19 @@ def run(quick: bool = False, model_path: str | None = None, threads: int = THREA
         floor = encoder_floor(model, batched, cfg) * 500 / N_STROKES
         figures["encoder_floor_s_per_segment_at_500_iterations"] = floor
         figures["target_0p5_s_over_encoder_floor"] = 0.5 / floor
+        # The successive-halving schedule with early stopping against the paper's, same run
+        # (its stages scaled down with --quick).
+        stages = (3, 3, 4) if quick else HALVING.stage_iterations
+        halving_cfg = replace(cfg, schedule="halving", stage_iterations=stages)
+        halved, t_halved, _ = timed_retime(paths, model, halving_cfg, times, batched=True)
+        figures["halving_s_per_segment"] = t_halved / N_STROKES
+        figures["paper_over_halving_time"] = t_batched / t_halved
+        ratios = [h.record.c_traj_after / b.record.c_traj_after for h, b in zip(halved, batched, strict=True)]
+        figures["halving_over_paper_c_traj_mean"] = float(np.mean(ratios))
+        figures["halving_over_paper_c_traj_max"] = float(np.max(ratios))
+        halved_summary = summary(halved)
+        for key in ("boundary_speed_median", "retimed_peak_limit_ratio_max", "fallback_strokes"):
+            figures[f"halving_{key}"] = halved_summary[key]
         figures.update(compare_toppra(model, paths, batched, cfg.control_dt))
         figures["ours_over_toppra_compute_time"] = (
             figures["s_per_segment_batched"] / figures["toppra_s_per_segment"]

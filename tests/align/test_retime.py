@@ -97,6 +97,7 @@ def test_defaults_are_the_papers() -> None:
     assert (c.n_intervals, c.n_candidates, c.iterations) == (64, 16, 500)
     assert (c.lr_theta, c.lr_tau, c.lambda_boundary) == (0.08, 0.0375, 50.0)
     assert c.v_grip is None and DEFAULT_V_GRIP == 0.07 and c.fs == 15.0
+    assert c.schedule == "paper"  # the successive-halving schedule is an option (bench_retime)
 
 
 @pytest.mark.parametrize(
@@ -615,6 +616,72 @@ def test_batched_strokes_equal_one_at_a_time() -> None:
         assert single.record.c_traj_after == pytest.approx(b.record.c_traj_after, rel=1e-8)
         np.testing.assert_allclose(single.q, b.q, atol=1e-9)
         np.testing.assert_allclose(single.alpha, b.alpha, atol=1e-9)
+
+
+def _optimised(cfg: RetimeConfig, strokes: list[np.ndarray], cost: object) -> tuple[Tensor, Tensor]:
+    path = arc_length_path(strokes, torch.float64, torch.device("cpu"))
+    batch = path.rows(torch.arange(len(strokes)).repeat_interleave(cfg.n_candidates))
+    tau0 = initial_durations(path.length, cfg).reshape(-1)
+    return optimise_timing(batch, tau0, cost, cfg, DEFAULT_V_GRIP)  # type: ignore[arg-type]
+
+
+def test_halving_keeps_each_strokes_best_rows_and_freezes_the_others() -> None:
+    """Rows are independent, so successive halving is the paper's schedule row by row: a row
+    dropped after stage 1 holds the paper run's state at that iteration, a survivor the paper
+    run's state after all stages; survivors are each stroke's rows of lowest objective."""
+    cost = _random_cost(5, torch.float64)
+    rng = np.random.default_rng(11)
+    strokes = [smooth_stroke(rng, 30, 0.3), smooth_stroke(rng, 22, 0.5)]
+    base = RetimeConfig(n_candidates=4, n_intervals=8)
+    halving = replace(base, schedule="halving", stage_iterations=(6, 5), stage_keep=(4, 2), plateau_tol=0.0)
+    theta_h, tau_h = _optimised(halving, strokes, cost)
+    theta_6, tau_6 = _optimised(replace(base, iterations=6), strokes, cost)
+    theta_11, tau_11 = _optimised(replace(base, iterations=11), strokes, cost)
+    moved_on = ~torch.isclose(tau_h, tau_6, rtol=1e-12, atol=0.0)
+    assert moved_on.reshape(2, 4).sum(dim=1).tolist() == [2, 2]  # two survivors per stroke
+    torch.testing.assert_close(tau_h[~moved_on], tau_6[~moved_on], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(theta_h[~moved_on], theta_6[~moved_on], rtol=1e-9, atol=1e-12)
+    torch.testing.assert_close(tau_h[moved_on], tau_11[moved_on], rtol=1e-7, atol=1e-10)
+    torch.testing.assert_close(theta_h[moved_on], theta_11[moved_on], rtol=1e-7, atol=1e-9)
+    # The survivors were the lowest-objective rows of their stroke after stage 1.
+    path = arc_length_path(strokes, torch.float64, torch.device("cpu"))
+    batch = path.rows(torch.arange(2).repeat_interleave(4))
+    obj = retiming_objective(theta_6, tau_6, batch, cost, base.lambda_boundary, DEFAULT_V_GRIP).total
+    obj = obj + base.lambda_limit * limit_penalty(theta_6, tau_6, batch, base)
+    best = obj.detach().reshape(2, 4).argsort(dim=1)[:, :2]
+    assert (moved_on.reshape(2, 4).nonzero()[:, 1].reshape(2, 2) == best.sort(dim=1).values).all()
+
+
+def test_halving_stops_once_every_row_has_plateaued() -> None:
+    """With a tolerance no row can beat, the last stage stops at its second checkpoint (two
+    plateau windows); with none, it runs all its iterations."""
+    cost = _random_cost(6, torch.float64)
+    strokes = [smooth_stroke(np.random.default_rng(12), 30, 0.3)]
+    base = RetimeConfig(n_candidates=3, n_intervals=8)
+    stop = replace(base, schedule="halving", stage_iterations=(40,), stage_keep=(3,), plateau_window=4,
+                   plateau_tol=10.0)  # fmt: skip
+    _, tau_stop = _optimised(stop, strokes, cost)
+    _, tau_8 = _optimised(replace(base, iterations=8), strokes, cost)
+    torch.testing.assert_close(tau_stop, tau_8, rtol=1e-12, atol=0.0)
+    _, tau_all = _optimised(replace(stop, plateau_tol=0.0), strokes, cost)
+    _, tau_40 = _optimised(replace(base, iterations=40), strokes, cost)
+    torch.testing.assert_close(tau_all, tau_40, rtol=1e-12, atol=0.0)
+    (out,) = retime(strokes, cost, replace(stop, plateau_tol=0.0))
+    assert out.record.schedule == "halving"
+    check_retimed([out], strokes, 0.01)
+
+
+@pytest.mark.parametrize(
+    "changes",
+    [{"schedule": "fast"}, {"schedule": "halving", "stage_keep": (8, 4)},
+     {"schedule": "halving", "stage_iterations": (10,), "stage_keep": (16, 4)},
+     {"schedule": "halving", "stage_iterations": (10, 0), "stage_keep": (16, 4)},
+     {"schedule": "halving", "stage_iterations": (10, 10), "stage_keep": (16, 32)},
+     {"plateau_window": 0}, {"plateau_tol": -1.0}],
+)  # fmt: skip
+def test_bad_schedules_raise(changes: dict[str, object]) -> None:
+    with pytest.raises(ConfigError, match=r"schedule|stage|plateau"):
+        replace(RetimeConfig(), **changes)
 
 
 class _BundleLike:

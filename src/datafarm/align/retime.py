@@ -95,6 +95,7 @@ from datafarm.planning.timing import TimedTrajectory
 from datafarm.robot.limits import LIMITS, JointLimits
 
 F_HZ = 15.0
+SCHEDULES = ("paper", "halving")
 DEFAULT_V_GRIP = 0.07  # rad/s, the paper's mean joint speed next to gripper events in DROID
 TIME_TOL = 1e-9  # s; a duration within this of k / F or k dt counts as exactly on the grid
 MIN_STEP = 1e-9  # rad; consecutive waypoints closer than this are duplicates
@@ -129,6 +130,12 @@ class RetimeConfig:
     optimised objective (not the paper's; see the module docstring, "Limit penalty"); 0
     switches it off. fallback_growth, max_fallback_steps: the slow-down used when no
     candidate satisfies the limits. fs: the encoder rate F.
+
+    schedule: "paper" (all n_candidates for `iterations` Adam steps) or "halving" (successive
+    halving with early stopping, `optimise_halving`): stage k runs stage_iterations[k] steps
+    on the best stage_keep[k] candidates of each stroke by the optimised objective (the first
+    stage keeps all), and the last stage stops once every surviving candidate's objective has
+    improved by less than plateau_tol (relative) over plateau_window steps.
     """
 
     n_intervals: int = 64
@@ -152,6 +159,11 @@ class RetimeConfig:
     fallback_growth: float = 1.05
     max_fallback_steps: int = 60
     fs: float = F_HZ
+    schedule: str = "paper"
+    stage_iterations: tuple[int, ...] = (60, 60, 180)
+    stage_keep: tuple[int, ...] = (16, 4, 1)
+    plateau_window: int = 20
+    plateau_tol: float = 1e-3
 
     def __post_init__(self) -> None:
         for name, low in (
@@ -189,6 +201,19 @@ class RetimeConfig:
         for name in ("velocity_scale", "acceleration_scale"):
             if not 0.0 < getattr(self, name) <= 1.0:
                 raise ConfigError(f"RetimeConfig.{name} must be in (0, 1], got {getattr(self, name)}")
+        if self.schedule not in SCHEDULES:
+            raise ConfigError(f"RetimeConfig.schedule must be one of {SCHEDULES}, got {self.schedule!r}")
+        its, keep = tuple(self.stage_iterations), tuple(self.stage_keep)
+        if self.schedule == "halving" and (
+            not its or len(its) != len(keep) or min(its) < 1 or keep[0] != self.n_candidates
+            or any(b > a for a, b in itertools.pairwise(keep)) or keep[-1] < 1
+        ):  # fmt: skip
+            raise ConfigError(
+                "RetimeConfig: the halving schedule needs stage_iterations >= 1 and stage_keep of the same "
+                f"length, non-increasing from n_candidates to >= 1; got {its} and {keep}"
+            )
+        if self.plateau_window < 1 or not self.plateau_tol >= 0:
+            raise ConfigError("RetimeConfig: plateau_window must be >= 1 and plateau_tol >= 0")
 
 
 # ---------------------------------------------------------------- the time scaling
@@ -662,34 +687,129 @@ def initial_durations(length: Tensor, config: RetimeConfig) -> Tensor:
     return tau.clamp(config.min_duration, config.max_duration)
 
 
+class _Adam:
+    """Adam on (theta (B, M), log tau (B,)) of B independent candidates, whose rows can be
+    dropped between steps (`keep`) with their moment estimates, as if they had never shared a
+    batch (the objective is a sum of per-row terms)."""
+
+    def __init__(self, theta: Tensor, log_tau: Tensor, config: RetimeConfig) -> None:
+        self.config = config
+        self.bounds = math.log(config.min_duration), math.log(config.max_duration)
+        self._start(theta, log_tau)
+
+    def _start(self, theta: Tensor, log_tau: Tensor) -> None:
+        self.theta = theta.detach().clone().requires_grad_(True)
+        self.log_tau = log_tau.detach().clone().requires_grad_(True)
+        self.opt = torch.optim.Adam(
+            [
+                {"params": [self.theta], "lr": self.config.lr_theta},
+                {"params": [self.log_tau], "lr": self.config.lr_tau},
+            ]
+        )
+
+    def step(self, path: ArcLengthPath, model: CostModel, v_grip: float) -> Tensor:
+        """One Adam step on every row; returns each row's objective (B,) before the step."""
+        cfg = self.config
+        self.opt.zero_grad(set_to_none=True)
+        tau = self.log_tau.exp()
+        total = retiming_objective(self.theta, tau, path, model, cfg.lambda_boundary, v_grip, cfg.fs).total
+        if cfg.lambda_limit > 0:
+            total = total + cfg.lambda_limit * limit_penalty(self.theta, tau, path, cfg)
+        # Rows are independent, so the gradient of the sum is each row's own gradient.
+        total.sum().backward()
+        self.opt.step()
+        with torch.no_grad():
+            self.log_tau.clamp_(*self.bounds)
+        return total.detach()
+
+    def keep(self, index: Tensor) -> None:
+        """Continue with rows `index` (R,) only, their Adam moments and step count kept."""
+        old = [self.theta, self.log_tau]
+        state = [self.opt.state.get(p, {}) for p in old]
+        self._start(self.theta[index], self.log_tau[index])
+        for p, st in zip((self.theta, self.log_tau), state, strict=True):
+            if st:
+                self.opt.state[p] = {
+                    "step": st["step"].clone(), "exp_avg": st["exp_avg"][index].clone(),
+                    "exp_avg_sq": st["exp_avg_sq"][index].clone(),
+                }  # fmt: skip
+
+    def values(self) -> tuple[Tensor, Tensor]:
+        return self.theta.detach(), self.log_tau.detach().exp()
+
+
 def optimise_timing(
     path: ArcLengthPath, tau0: Tensor, model: CostModel, config: RetimeConfig, v_grip: float
 ) -> tuple[Tensor, Tensor]:
-    """Adam on (theta, log tau) of B candidates at once from theta = 0, tau = tau0 (B,).
+    """Adam on (theta, log tau) of B candidates at once from theta = 0, tau = tau0 (B,), on the
+    config's schedule (the paper's: `iterations` steps for all; or `optimise_halving`).
 
     Returns the final (theta (B, M), tau (B,)), detached.
     """
-    theta = torch.zeros(
-        len(tau0), config.n_intervals, dtype=tau0.dtype, device=tau0.device, requires_grad=True
-    )
-    log_tau = tau0.detach().log().clone().requires_grad_(True)
-    opt = torch.optim.Adam(
-        [{"params": [theta], "lr": config.lr_theta}, {"params": [log_tau], "lr": config.lr_tau}]
-    )
-    lo, hi = math.log(config.min_duration), math.log(config.max_duration)
+    theta0 = torch.zeros(len(tau0), config.n_intervals, dtype=tau0.dtype, device=tau0.device)
+    if config.schedule == "halving":
+        return optimise_halving(path, theta0, tau0, model, config, v_grip)
+    adam = _Adam(theta0, tau0.log(), config)
     for _ in range(config.iterations):
-        opt.zero_grad(set_to_none=True)
-        tau = log_tau.exp()
-        terms = retiming_objective(theta, tau, path, model, config.lambda_boundary, v_grip, config.fs)
-        total = terms.total
-        if config.lambda_limit > 0:
-            total = total + config.lambda_limit * limit_penalty(theta, tau, path, config)
-        # Rows are independent, so the gradient of the sum is each row's own gradient.
-        total.sum().backward()
-        opt.step()
+        adam.step(path, model, v_grip)
+    return adam.values()
+
+
+def optimise_halving(
+    path: ArcLengthPath, theta0: Tensor, tau0: Tensor, model: CostModel, config: RetimeConfig, v_grip: float
+) -> tuple[Tensor, Tensor]:
+    """Successive halving of the candidates with early stopping (`RetimeConfig.schedule`).
+
+    The B = strokes x n_candidates rows (row = stroke * C + c) all start as in the paper's
+    schedule. After each stage but the last, each stroke keeps its stage_keep[k + 1] rows of
+    lowest optimised objective (the one Adam minimises, limit penalty included). The last stage
+    stops early once every surviving row's objective has improved by less than plateau_tol
+    (relative) over the last plateau_window steps. A dropped row is frozen where it is: every
+    row stays a candidate for the final check and selection. Returns (theta (B, M), tau (B,)).
+
+    Stopping rows one by one as each plateaus was measured and rejected: on the benchmark's 6
+    strokes a row's objective often stalls for 20 steps and then descends again, and freezing
+    rows at their first stall raised the selected c_traj by 13 % on average (47 % on one).
+    """
+    C = config.n_candidates
+    theta_out, tau_out = theta0.clone(), tau0.detach().clone()
+    alive = torch.arange(len(tau0), device=tau0.device)  # rows still optimised, stroke-major
+    adam = _Adam(theta0, tau0.log(), config)
+    stages = list(zip(config.stage_iterations, (*config.stage_keep[1:], None), strict=True))
+    for iterations, keep_next in stages:
+        checkpoint: Tensor | None = None
+        for it in range(1, iterations + 1):
+            objective = adam.step(path.rows(alive), model, v_grip)
+            if keep_next is not None or it % config.plateau_window:
+                continue
+            if checkpoint is not None:
+                gain = (checkpoint - objective) / objective.abs().clamp_min(1e-9)
+                if bool((torch.nan_to_num(gain, nan=0.0) < config.plateau_tol).all()):
+                    break  # every surviving row has plateaued
+            checkpoint = objective
+        theta, tau = adam.values()
+        theta_out[alive], tau_out[alive] = theta, tau
+        if keep_next is None:
+            break
+        # Each row's objective after the stage's last step, ranked within its stroke.
+        sub = path.rows(alive)
         with torch.no_grad():
-            log_tau.clamp_(lo, hi)
-    return theta.detach(), log_tau.detach().exp()
+            objective = retiming_objective(
+                theta, tau, sub, model, config.lambda_boundary, v_grip, config.fs
+            ).total
+            if config.lambda_limit > 0:
+                objective = objective + config.lambda_limit * limit_penalty(theta, tau, sub, config)
+        per = len(alive) // (len(tau0) // C)  # rows per stroke now
+        order = torch.nan_to_num(objective, nan=torch.inf).reshape(-1, per).argsort(dim=1)[:, :keep_next]
+        local = (
+            (order + per * torch.arange(order.shape[0], device=order.device)[:, None])
+            .reshape(-1)
+            .sort()
+            .values
+        )
+        alive = alive[local]
+        adam.keep(local)
+    return theta_out, tau_out
 
 
 # ---------------------------------------------------------------- candidate selection
@@ -842,7 +962,8 @@ class RetimeRecord:
     v_start, v_end: boundary speeds (rad/s, over the first / last 15 Hz frame interval);
     v_ratio, a_ratio: peak fractions of the (scaled) limits as checked (`executed_limit_ratios`);
     n_rejected: candidates over a limit; fallback: whether the slow-down fallback was used;
-    seconds: this stroke's share (1 / number of strokes) of the batch's wall time.
+    seconds: this stroke's share (1 / number of strokes) of the batch's wall time; schedule:
+    the optimisation schedule that ran (`RetimeConfig.schedule`).
     """
 
     tau: float
@@ -856,6 +977,7 @@ class RetimeRecord:
     n_candidates: int
     fallback: bool
     seconds: float
+    schedule: str = "paper"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -1030,7 +1152,7 @@ def _finish(
         tau=float(check.tau[0]), c_traj_before=float(before), c_traj_after=float(check.c_traj[0]),
         v_start=float(check.v_start[0]), v_end=float(check.v_end[0]), v_ratio=float(check.v_ratio[0]),
         a_ratio=float(check.a_ratio[0]), n_rejected=choice.n_rejected, n_candidates=config.n_candidates,
-        fallback=choice.fallback, seconds=seconds,
+        fallback=choice.fallback, seconds=seconds, schedule=config.schedule,
     )  # fmt: skip
     alpha = time_fractions(choice.theta)[0].double().cpu().numpy()
     cuts = tuple(int(k) for k in check.cuts[0].tolist() if k >= 0)
