@@ -38,7 +38,7 @@ Choices made here (the paper leaves them open; all are fields of `EncoderTrainCo
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -47,6 +47,12 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from datafarm.errors import ConfigError, InputError
+from datafarm.reference.discriminant import (
+    add_reference_residual,
+    fisher_ratio,
+    probe_accuracy,
+    silhouette_two_class,
+)
 from datafarm.reference.encoder import EncoderArchConfig, TrajectoryEncoder, encoder_input
 from datafarm.trajectory.descriptors import (
     BAND_AND_SPECTRAL,
@@ -89,6 +95,13 @@ class EncoderTrainConfig:
     eval_batch_size: int = 256
     fs: float = F_HZ
     seed: int = 0
+    # With planner negatives only (`train_encoder(..., negatives=...)`); the released values:
+    fisher_weight: float = 1.0
+    crops_per_negative: int = 16
+    negative_share: float = 0.5
+    negative_heldout_fraction: float = 0.2
+    residual_copies: int = 1
+    residual_window: int = 5
 
     def __post_init__(self) -> None:
         positive_ints = ("epochs", "steps_per_epoch", "batch_size", "min_crop_frames", "eval_batch_size")
@@ -104,6 +117,14 @@ class EncoderTrainConfig:
         if self.beta_warmup_epochs < 0 or self.crops_per_episode < 0 or self.recrop_every < 0:
             raise ConfigError("EncoderTrainConfig.beta_warmup_epochs, crops_per_episode, recrop_every >= 0")
         self.crop_spec()  # validates the crop fields
+        self.negative_crop_spec()
+        if self.fisher_weight < 0 or self.residual_copies < 0 or self.residual_window < 2:
+            raise ConfigError(
+                "EncoderTrainConfig: fisher_weight >= 0, residual_copies >= 0, residual_window >= 2"
+            )
+        for name in ("negative_share", "negative_heldout_fraction"):
+            if not 0 < getattr(self, name) < 1:
+                raise ConfigError(f"EncoderTrainConfig.{name} must be in (0, 1), got {getattr(self, name)}")
         if self.arch.n_descriptors != len(DESCRIPTOR_NAMES):
             raise ConfigError(
                 f"arch.n_descriptors must be {len(DESCRIPTOR_NAMES)}, got {self.arch.n_descriptors}"
@@ -132,6 +153,10 @@ class EncoderTrainConfig:
             self.min_crop_frames,
             self.max_window,
         )
+
+    def negative_crop_spec(self) -> CropSpec:
+        """The crops of planner negatives: as `crop_spec` with ``crops_per_negative`` crops."""
+        return replace(self.crop_spec(), crops_per_episode=self.crops_per_negative)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -351,6 +376,9 @@ class EpochRecord:
     heldout_aux: float
     heldout_kl: float
     seconds: float
+    train_fisher: float | None = None
+    heldout_silhouette: float | None = None
+    heldout_probe: float | None = None
 
 
 @dataclass(frozen=True)
@@ -366,6 +394,9 @@ class TrainResult:
     heldout_r2: dict[str, float]
     train_episodes: tuple[int, ...]
     heldout_episodes: tuple[int, ...]
+    objective: str = "self-supervised"
+    train_negatives: tuple[int, ...] = ()
+    heldout_negatives: tuple[int, ...] = ()
 
     def build_encoder(self) -> TrajectoryEncoder:
         """A fresh `TrajectoryEncoder` (CPU, float32, eval mode) with the kept weights."""
@@ -471,8 +502,14 @@ class _Trainer:
     weight: Tensor
     step: int = 0
 
-    def train_step(self, windows: np.ndarray, targets: np.ndarray) -> tuple[float, float, float]:
-        """One optimisation step on a batch of windows -> (loss, aux, kl) before the step."""
+    def train_step(
+        self, windows: np.ndarray, targets: np.ndarray, negative: np.ndarray | None = None
+    ) -> tuple[float, float, float, float]:
+        """One optimisation step on a batch of windows -> (loss, aux, kl, fisher) before the step.
+
+        negative (B,) bool marks planner windows: the Fisher term on mu, weighted by
+        ``fisher_weight``, is then added (without it, fisher is 0 and the step is the paper's).
+        """
         cfg = self.config
         x, mask = window_batch(self.episodes, windows, self.stats, cfg.fs, self.device)
         if cfg.input_noise > 0:
@@ -483,13 +520,29 @@ class _Trainer:
         aux = aux_loss(self.model.predict_descriptors(z), target, self.weight)
         kl = free_bits_kl(out.mu, out.logvar, cfg.free_bits)
         loss = aux + beta_at(self.step, cfg) * kl
+        fisher = torch.zeros(())
+        if negative is not None:
+            fisher = fisher_ratio(out.mu, torch.from_numpy(negative).to(self.device))
+            loss = loss + cfg.fisher_weight * fisher
         self.optimiser.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
         self.optimiser.step()
         self.schedule.step()
         self.step += 1
-        return float(loss.detach()), float(aux.detach()), float(kl.detach())
+        return float(loss.detach()), float(aux.detach()), float(kl.detach()), float(fisher.detach())
+
+    @torch.no_grad()
+    def embed(self, windows: np.ndarray) -> np.ndarray:
+        """Deterministic embeddings mu (K, d) of windows (K, 3), in eval mode."""
+        self.model.eval()
+        out = []
+        for lo in range(0, len(windows), self.config.eval_batch_size):
+            sl = slice(lo, lo + self.config.eval_batch_size)
+            x, mask = window_batch(self.episodes, windows[sl], self.stats, self.config.fs, self.device)
+            out.append(self.model.embed(x, mask).double().cpu().numpy())
+        self.model.train()
+        return np.concatenate(out)
 
     @torch.no_grad()
     def evaluate(self, pool: _Pool, eps: Tensor) -> tuple[float, float, float, np.ndarray]:
@@ -588,7 +641,7 @@ def _run_epoch(
 ) -> tuple[float, float, float]:
     """One epoch of ``steps_per_epoch`` steps -> mean (loss, aux, kl)."""
     cfg = tr.config
-    sums = np.zeros(3)
+    sums = np.zeros(4)
     for b in _batches(len(pool.windows), cfg.steps_per_epoch, cfg.batch_size, rng):
         sums += tr.train_step(pool.windows[b], pool.targets[b])
         progress.advance(task)
@@ -602,8 +655,13 @@ def train_encoder(
     held_out_fraction: float = 0.1,
     progress: bool = True,
     device: str | torch.device = "cpu",
+    negatives: list[np.ndarray] | None = None,
 ) -> TrainResult:
     """Train E_phi and its auxiliary head on reference episodes (each (T_i, 7) at 15 Hz).
+
+    With ``negatives`` (planner trajectories, each (T_i, 7) at 15 Hz) the objective is the
+    released checkpoint's (`_train_fisher`): the Fisher term on balanced batches, the epoch
+    chosen by held-out silhouette. Without, it is the paper's self-supervised objective.
 
     Episodes are split at random (seeded) into training and held-out sets; the returned
     encoder state is the epoch with the lowest held-out loss. See the module docstring for the
@@ -612,10 +670,15 @@ def train_encoder(
     """
     cfg = config or EncoderTrainConfig()
     eps_list = check_episodes(episodes, cfg.min_crop_frames, min_count=2)  # training + held-out
+    neg_list = None if negatives is None else check_episodes(negatives, cfg.min_crop_frames, min_count=2)
+    if neg_list is not None and cfg.batch_size < 4:
+        raise ConfigError(f"training with negatives needs batch_size >= 4, got {cfg.batch_size}")
     dev = torch.device(device)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
-        return _train(eps_list, cfg, held_out_fraction, progress, dev)
+        if neg_list is None:
+            return _train(eps_list, cfg, held_out_fraction, progress, dev)
+        return _train_fisher(eps_list, neg_list, cfg, held_out_fraction, progress, dev)
 
 
 def _train(
@@ -677,6 +740,165 @@ def _train(
     )
 
 
+# ---------------------------------------------------------------- training with planner negatives
+
+
+# The held-out silhouette is computed on at most this many latents per class (evenly spaced).
+SILHOUETTE_MAX_PER_CLASS = 2000
+
+
+@dataclass(frozen=True)
+class _Negatives:
+    """Planner negatives prepared for training: training ones (and their jittered copies), then
+    held-out ones (and theirs); ``n_train`` of ``episodes`` are training ones."""
+
+    episodes: list[np.ndarray]
+    n_train: int
+    train_ids: tuple[int, ...]
+    held_ids: tuple[int, ...]
+
+
+def _prepare_negatives(
+    negatives: list[np.ndarray],
+    ref_train: list[np.ndarray],
+    ref_held: list[np.ndarray],
+    cfg: EncoderTrainConfig,
+    rng: np.random.Generator,
+) -> _Negatives:
+    """Split the negatives and add ``residual_copies`` jittered copies of each (the residual of
+    training references for training negatives, of held-out references for held-out ones)."""
+    train_idx, held_idx = split_episodes(len(negatives), cfg.negative_heldout_fraction, rng)
+
+    def with_copies(idx: np.ndarray, refs: list[np.ndarray]) -> list[np.ndarray]:
+        base = [negatives[i] for i in idx]
+        copies = [
+            add_reference_residual(q, refs, cfg.residual_window, rng)
+            for q in base
+            for _ in range(cfg.residual_copies)
+        ]
+        return base + copies
+
+    train, held = with_copies(train_idx, ref_train), with_copies(held_idx, ref_held)
+    return _Negatives(
+        train + held, len(train), tuple(int(i) for i in train_idx), tuple(int(i) for i in held_idx)
+    )
+
+
+def _negative_pool(tr: _Trainer, episodes: list[np.ndarray], offset: int, rng: np.random.Generator) -> _Pool:
+    """Full episodes + ``crops_per_negative`` crops of negatives, indexed from ``offset`` in
+    ``tr.episodes``, in length order, with targets normalised by the reference norm."""
+    windows = sample_crops(np.array([len(e) for e in episodes]), tr.config.negative_crop_spec(), rng)
+    f = window_descriptors(episodes, windows, tr.config.fs)
+    windows[:, 0] += offset
+    order = np.argsort(windows[:, 2], kind="stable")
+    return _Pool(windows[order], tr.norm.normalise(f[order]))
+
+
+def _evenly(n: int, cap: int) -> np.ndarray:
+    return np.unique(np.linspace(0, n - 1, min(n, cap)).round().astype(np.int64))
+
+
+def separation(z_ref: np.ndarray, z_neg: np.ndarray) -> tuple[float, float]:
+    """(silhouette, probe balanced accuracy) of reference latents (K_r, d) against negatives (K_n, d).
+
+    The silhouette uses at most ``SILHOUETTE_MAX_PER_CLASS`` evenly spaced latents per class.
+    """
+    zr, zn = (
+        z_ref[_evenly(len(z_ref), SILHOUETTE_MAX_PER_CLASS)],
+        z_neg[_evenly(len(z_neg), SILHOUETTE_MAX_PER_CLASS)],
+    )
+    labels = np.r_[np.zeros(len(zr), bool), np.ones(len(zn), bool)]
+    sil = silhouette_two_class(np.concatenate([zr, zn]), labels)
+    probe = probe_accuracy(
+        np.concatenate([z_ref, z_neg]), np.r_[np.zeros(len(z_ref), bool), np.ones(len(z_neg), bool)]
+    )
+    return sil, probe
+
+
+def _fisher_epoch(
+    tr: _Trainer, pools: tuple[_Pool, _Pool], rng: np.random.Generator, progress: Progress, task: Any
+) -> np.ndarray:
+    """One epoch on balanced batches (``negative_share`` planner windows) -> mean (loss, aux, kl, fisher)."""
+    cfg, (ref, neg) = tr.config, pools
+    n_neg = min(max(1, round(cfg.batch_size * cfg.negative_share)), cfg.batch_size - 1)
+    n_ref = cfg.batch_size - n_neg
+    label = np.r_[np.zeros(n_ref, bool), np.ones(n_neg, bool)]  # (B,)
+    sums = np.zeros(4)
+    ref_batches = _batches(len(ref.windows), cfg.steps_per_epoch, n_ref, rng)
+    neg_batches = _batches(len(neg.windows), cfg.steps_per_epoch, n_neg, rng)
+    for br, bn in zip(ref_batches, neg_batches, strict=True):
+        windows = np.concatenate([ref.windows[br], neg.windows[bn]])  # (B, 3)
+        targets = np.concatenate([ref.targets[br], neg.targets[bn]])  # (B, 113)
+        sums += tr.train_step(windows, targets, label)
+        progress.advance(task)
+    return sums / cfg.steps_per_epoch
+
+
+def _train_fisher(
+    episodes: list[np.ndarray],
+    negatives: list[np.ndarray],
+    cfg: EncoderTrainConfig,
+    held_out_fraction: float,
+    show: bool,
+    dev: torch.device,
+) -> TrainResult:
+    """Descriptor regression + KL + ``fisher_weight`` x Fisher term on balanced batches; the
+    kept epoch has the highest held-out silhouette (reference vs planner latents). The
+    reference side (split, channel statistics, descriptor norm, pools) is as in `_train`."""
+    tr, held, train_ids, held_ids, channel_stats, first = _setup(episodes, cfg, held_out_fraction, dev)
+    n_train, n_ref = len(train_ids), len(tr.episodes)
+    rng_neg = np.random.default_rng([cfg.seed, 2])
+    neg = _prepare_negatives(negatives, tr.episodes[:n_train], tr.episodes[n_train:], cfg, rng_neg)
+    tr.episodes = tr.episodes + neg.episodes
+    neg_train = neg.episodes[: neg.n_train]
+    held_neg = _negative_pool(tr, neg.episodes[neg.n_train :], n_ref + neg.n_train, rng_neg)
+    rng = np.random.default_rng([cfg.seed, 1])
+    eps = torch.randn(
+        len(held.windows), cfg.arch.latent_dim, generator=torch.Generator().manual_seed(cfg.seed)
+    )
+    pools = (_Pool(first[0], tr.norm.normalise(first[1])), _negative_pool(tr, neg_train, n_ref, rng_neg))
+    history: list[EpochRecord] = []
+    best: tuple[float, int, dict[str, Tensor], np.ndarray] | None = None
+    with _progress(show) as bar:
+        task = bar.add_task("", total=cfg.epochs * cfg.steps_per_epoch)
+        for epoch in range(cfg.epochs):
+            t0 = time.perf_counter()
+            if epoch > 0 and cfg.recrop_every > 0 and epoch % cfg.recrop_every == 0:
+                w, f = _make_pool(tr.episodes[:n_train], cfg, rng)
+                pools = (_Pool(w, tr.norm.normalise(f)), _negative_pool(tr, neg_train, n_ref, rng))
+            lr = tr.optimiser.param_groups[0]["lr"]
+            loss, aux, kl, fisher = _fisher_epoch(tr, pools, rng, bar, task)
+            h_loss, h_aux, h_kl, pred = tr.evaluate(held, eps)
+            sil, probe = separation(tr.embed(held.windows), tr.embed(held_neg.windows))
+            history.append(
+                EpochRecord(
+                    epoch, float(loss), float(aux), float(kl), beta_at(tr.step - 1, cfg), lr,
+                    h_loss, h_aux, h_kl, time.perf_counter() - t0, float(fisher), sil, probe,
+                )
+            )  # fmt: skip
+            if best is None or sil > best[0]:
+                state = {k: v.detach().cpu().clone() for k, v in tr.model.state_dict().items()}
+                best = (sil, epoch, state, pred)
+            bar.update(
+                task, description=f"epoch {epoch + 1}/{cfg.epochs} loss {loss:.3f} silhouette {sil:.3f}"
+            )
+    assert best is not None
+    return TrainResult(
+        config=cfg,
+        encoder_state=best[2],
+        channel_stats=channel_stats,
+        descriptor_norm=tr.norm,
+        history=tuple(history),
+        best_epoch=best[1],
+        heldout_r2=descriptor_r2(best[3], held.targets),
+        train_episodes=train_ids,
+        heldout_episodes=held_ids,
+        objective="fisher",
+        train_negatives=neg.train_ids,
+        heldout_negatives=neg.held_ids,
+    )
+
+
 __all__ = [
     "CropSpec",
     "DescriptorNorm",
@@ -694,6 +916,7 @@ __all__ = [
     "prefix_mask",
     "sample_crops",
     "sample_segments",
+    "separation",
     "split_episodes",
     "train_encoder",
     "window_batch",
