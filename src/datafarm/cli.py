@@ -125,8 +125,13 @@ def fit(
     overwrite: bool = typer.Option(
         False, "--overwrite", help="Replace a bundle already at --out (never anything else)."
     ),
+    negatives: str | None = typer.Option(
+        None, "--negatives", help="Planner trajectories (`datafarm negatives`): train with the Fisher term."
+    ),
 ) -> None:
-    """Fit the reference models (p_conf, E_phi, N(mu, Sigma)) and save a ReferenceModel bundle."""
+    """Fit the reference models (p_conf, E_phi, N(mu, Sigma)) and save a ReferenceModel bundle.
+
+    Without --negatives the encoder's objective is the paper's self-supervised one."""
     from datafarm.reference.fit import SCHEDULES, fit_reference
 
     if schedule not in SCHEDULES:
@@ -136,8 +141,38 @@ def fit(
     with _interruptible(f"fitting {out}"):
         fit_reference(
             reference, out, schedule, seed, max_episodes,  # type: ignore[arg-type]
-            skip_invalid=skip_invalid, overwrite=overwrite,
+            skip_invalid=skip_invalid, overwrite=overwrite, negatives=negatives,
         )  # fmt: skip
+
+
+@app.command("negatives")
+def negatives_cmd(
+    tasks: str = typer.Option("plate,tray,sort", "--tasks", help="Comma-separated tasks: plate, tray, sort."),
+    n: int = typer.Option(20, "--n", min=1, help="Planned trajectories per task."),
+    seed: int | None = typer.Option(None, "--seed", min=0, help="First scene seed (default 100000)."),
+    out: str = typer.Option(..., "--out", help="Dataset root (DIR/meta/info.json)."),
+    max_attempts: int | None = typer.Option(
+        None, "--max-attempts", min=1, help="Seeds to try per task (4 n)."
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset datafarm wrote at --out."),
+) -> None:
+    """Plan raw-planner trajectories (not executed, not rendered) as negatives for `fit --negatives`."""
+    from datafarm.export.lerobot import check_dataset_root
+    from datafarm.reference.negatives import DEFAULT_FIRST_SEED, build_negatives
+    from datafarm.tasks.scenes import TASKS
+
+    names = [t.strip() for t in tasks.split(",") if t.strip()]
+    bad = [t for t in names if t not in TASKS]
+    if bad or not names:
+        raise InputError(f"--tasks must name tasks of {list(TASKS)}, got {tasks!r}")
+    check_dataset_root(Path(out), overwrite)
+    first = DEFAULT_FIRST_SEED if seed is None else seed
+    with _interruptible(f"{out}: planning negatives"):
+        summary = build_negatives(
+            out, names, n, first, max_attempts=max_attempts, overwrite=overwrite,
+            progress=lambda task, done: typer.echo(f"{task}: {done}/{n}", err=True),
+        )  # fmt: skip
+    typer.echo(summary.line())
 
 
 @app.command("generate")

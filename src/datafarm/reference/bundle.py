@@ -274,11 +274,19 @@ class ReferenceModel:
             raise DataError(f"{meta_path}: malformed bundle ({type(exc).__name__}: {exc})") from None
         return model
 
+    @property
+    def objective(self) -> str:
+        """The encoder's training objective: "fisher" (with planner negatives, `provenance
+        ["negatives"]` names them) or "self-supervised" (the paper's; bundles from before the
+        field say nothing and were trained so)."""
+        return str(self.provenance.get("objective", "self-supervised"))
+
     def __repr__(self) -> str:
         p = self.provenance
         return (
             f"ReferenceModel(episodes={p.get('episodes')}, frames={p.get('frames')}, "
-            f"gmm_components={self.gmm.n_components}, latent_dim={self.latent.dim}, v_grip={self.v_grip:.3f})"
+            f"gmm_components={self.gmm.n_components}, latent_dim={self.latent.dim}, "
+            f"v_grip={self.v_grip:.3f}, objective={self.objective!r})"
         )
 
 

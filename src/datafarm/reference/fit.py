@@ -67,6 +67,7 @@ from datafarm.reference.train_encoder import (
     TrainResult,
     descriptor_r2,
     sample_crops,
+    sample_segments,
     train_encoder,
     window_descriptors,
 )
@@ -275,6 +276,16 @@ def figures_table(metrics: dict[str, Any]) -> Table:
         table.add_row(f"{cost} p50 / p90 / p99", f"{p['p50']:.2f} / {p['p90']:.2f} / {p['p99']:.2f}")
     vg = metrics["v_grip"]
     table.add_row("v_grip (rad/s)", f"{vg['value']:.3f} ({vg['frames']} frames, {vg['events']} events)")
+    table.add_row("encoder objective", str(metrics.get("objective", "self-supervised")))
+    sep = metrics.get("negatives_separation")
+    if sep:
+        table.add_row(
+            "validation negatives above c_traj p99", f"{100 * sep['share_above_reference_p99']:.1f} %"
+        )
+        table.add_row("c_traj AUC, validation negatives", f"{sep['auc']:.3f}")
+        table.add_row(
+            "held-out silhouette / probe", f"{sep['heldout_silhouette']:.3f} / {sep['heldout_probe']:.3f}"
+        )
     return table
 
 
@@ -321,15 +332,19 @@ def _fit_models(
     held_out_fraction: float,
     show: bool,
     say: Callable[[str], None],
+    negatives: list[np.ndarray] | None = None,
 ) -> _Fitted:
-    """p_conf on moving training frames, E_phi, and N(mu, Sigma) on the training episodes."""
+    """p_conf on moving training frames, E_phi (with the Fisher term when ``negatives`` are
+    given), and N(mu, Sigma) on the training reference episodes only."""
     t0 = time.perf_counter()
     moving = gather_moving_frames(train_q, enc_cfg.fs, MOVING_SPEED_THRESHOLD)  # (M, 7)
     gmm = fit_gmm(moving, gmm_cfg)
     say(f"p_conf: {gmm_cfg.n_components}-component GMM on {len(moving):,} moving frames "
         f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
     t0 = time.perf_counter()
-    result = train_encoder(train_q, enc_cfg, held_out_fraction=held_out_fraction, progress=show)
+    result = train_encoder(
+        train_q, enc_cfg, held_out_fraction=held_out_fraction, progress=show, negatives=negatives
+    )
     say(f"E_phi: {enc_cfg.epochs} x {enc_cfg.steps_per_epoch} steps, best epoch {result.best_epoch + 1} "
         f"({time.perf_counter() - t0:.1f} s)")  # fmt: skip
     t0 = time.perf_counter()
@@ -370,6 +385,7 @@ def _metrics(
             "gripper event (a run of gripper steps > 0.01 per 15 Hz frame, total change >= 0.05), "
             "over the training episodes",
         },
+        "objective": fitted.result.objective,
         "encoder_validation_r2": fitted.result.heldout_r2,
         "encoder_best_epoch": fitted.result.best_epoch,
         "encoder_history": [asdict(r) for r in fitted.result.history],
@@ -391,8 +407,15 @@ def fit_reference(
     encoder_config: EncoderTrainConfig | None = None,
     gmm_config: GMMConfig | None = None,
     latent_config: LatentConfig | None = None,
+    negatives: str | Path | None = None,
 ) -> ReferenceModel:
     """Fit p_conf, E_phi and N(mu, Sigma) on a reference dataset and save the bundle at out_dir.
+
+    negatives: a dataset of planner trajectories (`datafarm negatives`): the encoder is then
+      trained with the Fisher term against them (objective "fisher"; see `train_encoder`),
+      N(mu, Sigma) is still fitted on reference embeddings only, and the metrics gain the
+      separation of the encoder's validation negatives. Without it the objective is the
+      paper's ("self-supervised").
 
     schedule: the encoder schedule, ``paper`` (60 x 800 steps) or ``demo``; ``encoder_config``
       replaces it (recorded as schedule "custom"). gmm_config / latent_config default to the
@@ -417,18 +440,28 @@ def fit_reference(
     train_q = [data.q[i] for i in train_idx]
     held_q = [data.q[i] for i in held_idx]
     console.print(f"split: {len(train_idx)} training, {len(held_idx)} held-out episodes")
+    neg = None if negatives is None else load_reference(Path(negatives), skip_invalid=skip_invalid)
+    if neg is not None:
+        console.print(f"negatives: {neg.summary}")
     with torch.random.fork_rng(devices=[]):
         fitted = _fit_models(
-            train_q, gmm_cfg, enc_cfg, latent_cfg, held_out_fraction, progress, console.print
-        )
+            train_q, gmm_cfg, enc_cfg, latent_cfg, held_out_fraction, progress, console.print,
+            None if neg is None else neg.q,
+        )  # fmt: skip
     metrics = _metrics(
         fitted, held_q, train_q, [data.gripper[i] for i in train_idx], enc_cfg, latent_cfg, seed
     )
+    if neg is not None:
+        metrics["negatives_separation"] = negatives_separation(fitted, held_q, neg.q, latent_cfg)
     fit_cfg = {"schedule": "custom" if encoder_config else schedule, "seed": seed,
                "max_episodes": max_episodes, "held_out_fraction": held_out_fraction,
                "skip_invalid": skip_invalid, "fs": enc_cfg.fs,
                "moving_speed_threshold": MOVING_SPEED_THRESHOLD}  # fmt: skip
     provenance = _provenance(reference_dir, data, train_idx, held_idx, fitted.moving_frames, fit_cfg)
+    provenance["objective"] = fitted.result.objective
+    provenance["negatives"] = (
+        None if neg is None or negatives is None else _negatives_provenance(negatives, neg, fitted.result)
+    )
     provenance["fit_wall_s"] = time.perf_counter() - t_start
     model = ReferenceModel(
         fitted.gmm,
@@ -445,6 +478,57 @@ def fit_reference(
     console.print(figures_table(metrics))
     console.print(f"saved {out} ({provenance['fit_wall_s']:.1f} s)")
     return model
+
+
+def _negatives_provenance(path: str | Path, neg: ReferenceData, result: TrainResult) -> dict[str, Any]:
+    """Which negatives trained the encoder: path, content hash, episodes, the encoder's split."""
+    return {
+        "path": str(Path(path).resolve()),
+        "content_hash": neg.content_hash,
+        "episodes": len(neg.sources),
+        "frames_15hz": neg.frames,
+        "skipped": neg.skipped,
+        "train_episodes": len(result.train_negatives),
+        "validation_sources": [neg.sources[i] for i in result.heldout_negatives],
+    }
+
+
+def auc(negative: np.ndarray, reference: np.ndarray) -> float:
+    """ROC AUC of a cost: P(cost of a negative > cost of a reference), ties counted half."""
+    neg, ref = np.asarray(negative, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    greater = (neg[:, None] > ref[None, :]).mean()
+    ties = (neg[:, None] == ref[None, :]).mean()
+    return float(greater + 0.5 * ties)
+
+
+def negatives_separation(
+    fitted: _Fitted, held_q: list[np.ndarray], neg_q: list[np.ndarray], latent_cfg: LatentConfig
+) -> dict[str, Any]:
+    """c_traj on planner-length segments of the encoder's validation negatives (not trained on;
+    they chose the epoch) against segments of the held-out reference episodes: the share above
+    the reference's p99, the AUC, the kept epoch's held-out silhouette and probe accuracy."""
+    rng = np.random.default_rng([latent_cfg.seed, 13])
+    c = {}
+    for name, eps in (
+        ("reference", held_q),
+        ("negatives", [neg_q[i] for i in fitted.result.heldout_negatives]),
+    ):
+        windows = sample_segments(
+            np.array([len(e) for e in eps]), latent_cfg.percentile_segments_per_episode,
+            latent_cfg.segment_min_frames, latent_cfg.segment_max_frames, rng,
+        )  # fmt: skip
+        c[name] = fitted.cost.c_traj_windows(eps, windows, latent_cfg.batch_size)
+    p99 = float(np.percentile(c["reference"], 99))
+    best = fitted.result.history[fitted.result.best_epoch]
+    return {
+        "validation_negatives": len(fitted.result.heldout_negatives),
+        "segments": len(c["negatives"]),
+        "share_above_reference_p99": float((c["negatives"] > p99).mean()),
+        "auc": auc(c["negatives"], c["reference"]),
+        "negatives_c_traj_median": float(np.median(c["negatives"])),
+        "heldout_silhouette": best.heldout_silhouette,
+        "heldout_probe": best.heldout_probe,
+    }
 
 
 def _provenance(
@@ -478,6 +562,7 @@ __all__ = [
     "PAPER_V_GRIP",
     "SCHEDULES",
     "ReferenceData",
+    "auc",
     "c_conf_percentiles",
     "figures_table",
     "fit_reference",
@@ -485,6 +570,7 @@ __all__ = [
     "gripper_events",
     "heldout_descriptor_r2",
     "load_reference",
+    "negatives_separation",
     "schedule_config",
     "split_by_id",
 ]
