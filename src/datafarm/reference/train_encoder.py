@@ -30,6 +30,21 @@ Choices made here (the paper leaves them open; all are fields of `EncoderTrainCo
 - **Cosine annealing** of the learning rate is per step over all epochs x steps.
 - **The kept model** is the epoch with the lowest held-out loss (eval mode, latent samples
   with a fixed noise draw, no input noise).
+- **With planner negatives** (``train_encoder(..., negatives=...)``, `datafarm fit
+  --negatives`): the objective of the authors' released checkpoint (its provenance, recorded
+  by ``abhaybd/DataFarm-PyRoki``), ``L + fisher_weight * tr(S_w) / tr(S_b)`` with the Fisher
+  term of `datafarm.reference.discriminant` on the batch's deterministic embeddings mu.
+  Batches are balanced (``negative_share`` of each batch planner windows); planner
+  trajectories give ``crops_per_negative`` crops each (released: 6 per reference episode, 16
+  per planner trajectory), and each also comes ``residual_copies`` times with a reference
+  episode's high-frequency residual added (so that jitter alone cannot pass). The descriptor
+  targets of both classes are normalised by the reference norm; the channel statistics are
+  the reference's. ``negative_heldout_fraction`` of the negatives are held out, and the kept
+  epoch is the one with the highest two-class silhouette of held-out latents (the released
+  checkpoint was chosen by held-out pair silhouette, 0.855, with a held-out linear probe at
+  1.0); the probe's accuracy is recorded beside it. The negatives' split, crops and jitter
+  draw from their own seeded generator, so the reference split, channel statistics,
+  descriptor norm and held-out pool are the same as without them.
 - **Determinism.** One seed drives the episode split, the crops (a numpy Generator) and torch
   (``torch.manual_seed`` inside ``torch.random.fork_rng``, so the caller's global RNG state is
   left untouched). Same seed, same thread count and device -> bit-identical result on CPU.
