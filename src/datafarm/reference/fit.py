@@ -15,9 +15,12 @@
    above 0.02 rad/s) of the training episodes.
 4. **E_phi**: the encoder is trained on the training episodes with the ``paper`` schedule
    (60 epochs x 800 steps) or the short ``demo`` one; `train_encoder` splits off its own
-   validation episodes (from the training set) to keep the best epoch.
+   validation episodes (from the training set) to keep the best epoch. With planner negatives
+   (``negatives=``, `datafarm fit --negatives`, a dataset from `datafarm negatives`) it is
+   trained with the Fisher term against them (objective "fisher", see `train_encoder`);
+   without, with the paper's self-supervised objective. The provenance records which.
 5. **N(mu, Sigma)** on embeddings of planner-length segments, full episodes and crops of the
-   training episodes.
+   training reference episodes (never of negatives).
 6. **Held-out figures**: descriptor-prediction R^2 by descriptor group (full episodes and
    random crops of the held-out episodes, as in training), c_conf percentiles over the moving
    frames of the held-out episodes (the population p_conf describes), c_traj percentiles over
