@@ -211,3 +211,47 @@ def test_cli_negatives_writes_planned_trajectories(tmp_path: Path) -> None:
         assert ep.gripper_position.max() > 0.9 and ep.gripper_position[-1] < 0.1
         speed = np.linalg.norm(np.diff(ep.joint_position, axis=0), axis=1) * 15.0
         assert speed.max() > 0.05  # the arm moves
+
+
+@pytest.mark.slow
+def test_fit_with_planner_negatives_separates_unseen_plans(tmp_path: Path) -> None:
+    """Issue 21 on a smaller run: the demo schedule on 150 built-in episodes, negatives from 5
+    raw plans each of plate and tray; held-out raw plans of all three tasks (other seeds, sort
+    never among the negatives), the same plans with a held-out reference episode's
+    high-frequency residual added, and constant-velocity lines. Measured here (1 thread, these
+    segments): 97.2 %, 88.9 % and 93.1 % above the reference's c_traj p99, AUC 0.999 / 0.985 /
+    0.998; the same fit without negatives 13.9 %, 19.4 %, 0.6 % (AUC 0.84 / 0.82 / 0.63);
+    held-out reference segments 100 % under p99 (98.1 % without)."""
+    from datafarm.reference.discriminant import add_reference_residual
+    from datafarm.reference.negatives import build_negatives
+
+    build_corpus(tmp_path / "ref", 150, seed=0)
+    build_negatives(tmp_path / "neg", ["plate", "tray"], 5, 100_000)
+    build_negatives(tmp_path / "eval", ["plate", "tray", "sort"], 3, 200_000)
+    ref, plans = load_reference(tmp_path / "ref"), load_reference(tmp_path / "eval").q
+    with torch.random.fork_rng(devices=[]):
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            model = fit_reference(
+                tmp_path / "ref", tmp_path / "model", schedule="demo", seed=0, progress=False,
+                negatives=tmp_path / "neg",
+            )  # fmt: skip
+        finally:
+            torch.set_num_threads(threads)
+    held = set(model.provenance["heldout_sources"])
+    held_q = [q for q, s in zip(ref.q, ref.sources, strict=True) if s in held]
+    rng = np.random.default_rng(0)
+    sources = {
+        "plans": plans,
+        "jittered plans": [add_reference_residual(q, held_q, 5, rng) for q in plans],
+        "lines": joint_lines(40, 99),
+    }
+    p99 = model.metrics["percentiles"]["c_traj"]["p99"]
+    c_ref = _segment_costs(model, held_q, 1)
+    assert (c_ref <= p99).mean() >= 0.97
+    floors = {"plans": 0.94, "jittered plans": 0.8, "lines": 0.85}
+    for name, eps in sources.items():
+        c = _segment_costs(model, eps, 1)
+        assert (c > p99).mean() >= floors[name], (name, (c > p99).mean())
+        assert auc(c, c_ref) >= 0.97, (name, auc(c, c_ref))
