@@ -199,6 +199,7 @@ def test_cli_negatives_writes_planned_trajectories(tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     prov = json.loads((out / "meta" / "datafarm.json").read_text())
     assert prov["negatives"] is True and prov["mode"] == "raw" and prov["tasks"] == ["plate"]
+    assert prov["complete"] is True
     assert len(prov["seeds"]["plate"]) == 2 and min(prov["seeds"]["plate"]) >= 7
     episodes = list(read_episodes(out))
     assert len(episodes) == 2

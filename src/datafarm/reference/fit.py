@@ -433,6 +433,8 @@ def fit_reference(
     # before any reading or fitting: a file, an unwritable place, a folder that is no bundle
     # (the reference itself, say) are refused, --overwrite or not
     replaces = check_bundle_out(out, overwrite)
+    if negatives is not None and not Path(negatives).is_dir():
+        raise InputError(f"{negatives}: no negatives dataset there (make one with `datafarm negatives`)")
     enc_cfg = replace(encoder_config or schedule_config(schedule, seed), seed=seed)
     gmm_cfg = replace(gmm_config or GMMConfig(), seed=seed)
     latent_cfg = replace(latent_config or LatentConfig(crops=enc_cfg.crop_spec()), seed=seed)

@@ -15,7 +15,8 @@ executed or rendered, as one episode of our LeRobot layout:
   DROID's convention (`droid_actions`), the gripper position serving as the trigger.
 
 The dataset's provenance (``meta/datafarm.json``) records the tasks, the seeds
-tried and planned, the planner configuration and each failure reason.
+planned, the planner configuration and the failures by reason; it is rewritten after every
+episode with ``"complete": false`` until the run ends.
 """
 
 from __future__ import annotations
@@ -116,6 +117,31 @@ def _plan_one(task: str, seed: int, planner: Any) -> tuple[Episode | None, str]:
     return plan_episode(result.plan.steps, source, scene.instruction), ""
 
 
+def _provenance(
+    tasks: Sequence[str],
+    n: int,
+    first_seed: int,
+    seeds: dict[str, list[int]],
+    failures: dict[str, int],
+    planner: Any,
+    complete: bool,
+) -> dict[str, Any]:
+    """The dataset's ``meta/datafarm.json``; ``complete`` is False until the last task is done."""
+    return {
+        "negatives": True,
+        "description": DESCRIPTION,
+        "mode": "raw",
+        "tasks": list(tasks),
+        "n_per_task": n,
+        "first_seed": first_seed,
+        "seeds": seeds,
+        "failures": failures,
+        "planner": asdict(planner),
+        "fs": F_HZ,
+        "complete": complete,
+    }
+
+
 def build_negatives(
     out: str | Path,
     tasks: Sequence[str],
@@ -160,24 +186,12 @@ def build_negatives(
                 writer = LeRobotWriter(out, spec, overwrite=overwrite)
             writer.add_episodes([ep])
             seeds[task].append(seed)
+            writer.write_provenance(_provenance(tasks, n, first_seed, seeds, failures, planner, False))
             if progress is not None:
                 progress(task, len(seeds[task]))
     if writer is None:
         raise InputError(f"{out}: no seed of {list(tasks)} planned; nothing written ({failures})")
-    writer.write_provenance(
-        {
-            "negatives": True,
-            "description": DESCRIPTION,
-            "mode": "raw",
-            "tasks": list(tasks),
-            "n_per_task": n,
-            "first_seed": first_seed,
-            "seeds": seeds,
-            "failures": failures,
-            "planner": asdict(planner),
-            "fs": F_HZ,
-        }
-    )
+    writer.write_provenance(_provenance(tasks, n, first_seed, seeds, failures, planner, True))
     frames = writer.total_frames
     counts = {t: len(s) for t, s in seeds.items()}
     return NegativesSummary(Path(out), counts, seeds, failures, frames, time.perf_counter() - t0)
