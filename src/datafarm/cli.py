@@ -347,6 +347,12 @@ def demo_cmd(
     ablations: bool = typer.Option(False, "--ablations", help="Also generate the three ablation modes."),
     no_images: bool = typer.Option(False, "--no-images", help="Record without the camera images."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes generating demonstrations."),
+    negatives: int = typer.Option(
+        5,
+        "--negatives",
+        min=0,
+        help="Raw plans per task (plate, tray) the encoder is trained against (0: none).",
+    ),
 ) -> None:
     """The main job on the built-in data: corpus -> reference model -> raw and datafarm data -> report.
 
@@ -354,7 +360,9 @@ def demo_cmd(
     """
     from datafarm.pipeline.demo import DemoConfig, run_demo
 
-    cfg = DemoConfig(out, task, n, episodes, seed, ablations, images=not no_images, workers=workers)
+    cfg = DemoConfig(
+        out, task, n, episodes, seed, ablations, images=not no_images, workers=workers, negatives=negatives
+    )
     result = run_demo(cfg, say=typer.echo)
     typer.echo(f"reference corpus: {result.reference}")
     typer.echo(f"reference model:  {result.model}")

@@ -3,7 +3,11 @@
 Stages, each into its own folder under `out` (default `runs/demo`):
 
 1. `reference/`: the built-in synthetic teleoperation corpus (`reference.synthetic.build_corpus`);
-2. `model/`: the reference models fitted on it with the demo schedule (`reference.fit`);
+   `negatives/`: raw-planner trajectories of `plate` and `tray` (`reference.negatives`, planned,
+   not executed; `negatives` per task, seeds from 100000, disjoint from generation's);
+2. `model/`: the reference models fitted on the corpus with the demo schedule (`reference.fit`),
+   the encoder trained with the Fisher term against the negatives (the released checkpoint's
+   objective; ``negatives=0``: the paper's self-supervised objective alone);
 3. `<task>_<mode>/`: demonstrations of the task generated in `raw` and `datafarm` mode (and the
    three ablations with `ablations=True`), each a LeRobot dataset with its alignment record;
 4. `report/`: the alignment report over the reference and every generated dataset.
@@ -32,6 +36,9 @@ from datafarm.errors import ConfigError
 from datafarm.tasks.scenes import TASKS
 
 ABLATIONS = ("no-joint", "no-style", "no-timing")
+# The tasks the demo's negatives are planned on: `sort` stays out, so the report shows whether the
+# separation carries to a task the encoder never saw as a negative (issue 21).
+NEGATIVE_TASKS = ("plate", "tray")
 Say = Callable[[str], None]
 
 
@@ -41,6 +48,8 @@ class DemoConfig:
 
     episodes: reference corpus size; task, n: the task and successful demonstrations per mode;
     ablations: also generate the three ablation modes; images: record the camera images;
+    negatives: raw plans per negative task (NEGATIVE_TASKS) for the encoder's Fisher term (0:
+    none, the paper's self-supervised objective);
     workers: processes generating demonstrations side by side (`generate`'s; the default uses
     both cores of the reference machine). Workers do not change the data, so they are not
     part of any stage's cache key.
@@ -55,6 +64,7 @@ class DemoConfig:
     images: bool = True
     fmt: str = "v21"
     workers: int = 2
+    negatives: int = 5
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -63,6 +73,8 @@ class DemoConfig:
             raise ConfigError(f"demo needs workers >= 1, got {self.workers}")
         if self.n < 1 or self.episodes < 20:
             raise ConfigError(f"demo needs n >= 1 and episodes >= 20, got {self.n}, {self.episodes}")
+        if self.negatives < 0:
+            raise ConfigError(f"demo needs negatives >= 0, got {self.negatives}")
 
     @property
     def modes(self) -> tuple[str, ...]:
@@ -130,12 +142,14 @@ def run_demo(config: DemoConfig | None = None, say: Say = print) -> DemoResult:
     """Run (or reuse) every stage of the demo (see the module docstring)."""
     from datafarm.pipeline.generate import generate
     from datafarm.reference.fit import fit_reference
+    from datafarm.reference.negatives import DEFAULT_FIRST_SEED, build_negatives
     from datafarm.reference.synthetic import build_corpus
 
     cfg = config or DemoConfig()
     root = Path(cfg.out)
     root.mkdir(parents=True, exist_ok=True)
     ref_dir, model_dir, report_dir = root / "reference", root / "model", root / "report"
+    neg_dir = root / "negatives"
     datasets = {m: root / f"{cfg.task}_{m.replace('-', '_')}" for m in cfg.modes}
     result = DemoResult(root, ref_dir, model_dir, datasets, report_dir)
 
@@ -148,16 +162,39 @@ def run_demo(config: DemoConfig | None = None, say: Say = print) -> DemoResult:
             )  # fmt: skip
         say(summary.line())
 
+    def negatives_work() -> None:
+        with _progress() as bar:
+            job = bar.add_task("planning negatives", total=cfg.negatives * len(NEGATIVE_TASKS))
+            done: dict[str, int] = {}
+
+            def tick(task: str, count: int) -> None:
+                done[task] = count
+                bar.update(job, completed=sum(done.values()))
+
+            summary = build_negatives(neg_dir, NEGATIVE_TASKS, cfg.negatives, overwrite=True, progress=tick)
+        say(f"negatives: {summary.episodes} raw plans of {', '.join(NEGATIVE_TASKS)} in {neg_dir}")
+
+    negatives = neg_dir if cfg.negatives > 0 else None
+
     def model_work() -> None:
-        fit_reference(ref_dir, model_dir, "demo", cfg.seed, overwrite=True, progress=True)
+        fit_reference(
+            ref_dir, model_dir, "demo", cfg.seed, overwrite=True, progress=True, negatives=negatives
+        )
 
     ref_key = _stage(
         root, "reference", {"episodes": cfg.episodes, "seed": cfg.seed}, ref_dir / "meta" / "info.json",
         reference_work, result, say,
     )  # fmt: skip
+    neg_key: dict[str, Any] | None = None
+    if negatives is not None:
+        neg_key = _stage(
+            root, "negatives",
+            {"tasks": list(NEGATIVE_TASKS), "n": cfg.negatives, "first_seed": DEFAULT_FIRST_SEED},
+            neg_dir / "meta" / "info.json", negatives_work, result, say,
+        )  # fmt: skip
     model_key = _stage(
-        root, "model", {"reference": ref_key, "schedule": "demo", "seed": cfg.seed}, model_dir / "model.json",
-        model_work, result, say,
+        root, "model", {"reference": ref_key, "negatives": neg_key, "schedule": "demo", "seed": cfg.seed},
+        model_dir / "model.json", model_work, result, say,
     )  # fmt: skip
     data_keys = {}
     for mode in cfg.modes:

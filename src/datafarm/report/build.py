@@ -638,7 +638,17 @@ def _space_metrics(space: SpaceResult, cfg: ReportConfig) -> dict[str, Any]:
 
 
 def _model_metrics(model: ReferenceModel) -> dict[str, Any]:
-    keep = ("reference", "content_hash", "episodes", "frames", "schedule", "seed", "created")
+    keep = (
+        "reference",
+        "content_hash",
+        "episodes",
+        "frames",
+        "schedule",
+        "seed",
+        "created",
+        "objective",
+        "negatives",
+    )
     return {
         "percentiles": model.percentiles,
         "v_grip": model.v_grip,

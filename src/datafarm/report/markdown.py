@@ -213,8 +213,16 @@ def _intro(metrics: dict[str, Any]) -> list[str]:
         f"ReferenceModel: fitted on {prov.get('episodes')} episodes of `{prov.get('reference')}` "
         f"({prov.get('content_hash')}); c_conf p99 {fmt(metrics['model']['percentiles']['c_conf']['p99'])}, "
         f"c_traj p99 {fmt(metrics['model']['percentiles']['c_traj']['p99'])}, "
-        f"v_grip {fmt(metrics['model']['v_grip'])} rad/s.",
+        f"v_grip {fmt(metrics['model']['v_grip'])} rad/s. Encoder objective: {_objective(metrics)}.",
     ]
+
+
+def _objective(metrics: dict[str, Any]) -> str:
+    prov = metrics["model"]["provenance"]
+    if prov.get("objective") == "fisher":
+        neg = prov.get("negatives") or {}
+        return f"descriptor regression with the Fisher term against planner negatives (`{neg.get('path')}`)"
+    return "the paper's self-supervised descriptor regression (no planner negatives)"
 
 
 def render_markdown(metrics: dict[str, Any]) -> str:
