@@ -500,8 +500,8 @@ class PlanTracker:
         self.velocity_weight, self.correction = cfg.velocity_weight, cfg.correction
         self.dt = float(robot.station.model.opt.timestep)
         self.clock = clock or _Clock(len(ref.q) - 1)
-        self.gripper_steps: dict[int, str | None] = (
-            {i: s.holding for i, s in enumerate(plan.steps) if isinstance(s, GripperStep)}
+        self.gripper_steps: dict[int, GripperStep] = (
+            {i: s for i, s in enumerate(plan.steps) if isinstance(s, GripperStep)}
             if plan is not None and cfg.early_settle
             else {}
         )
@@ -513,13 +513,16 @@ class PlanTracker:
         self._sent, self._sent_frame = 0.0, 0
 
     def _gripper_stopped(self, k: int, step: int) -> bool:
-        """Whether gripper step `step` can end at frame k: the gripper has been commanded at least
-        one control period ago and now moves slower than gripper_still, and the object a grasp
-        closes on is between the pads (a soft toy can stop the fingers before both pads touch)."""
-        if k <= self._sent_frame or gripper_speed(self.robot.station) >= self.gripper_still:
+        """Whether gripper step `step` can end at frame k: its own command went out at an earlier
+        frame (after a skip a command can fall due only once its step has begun), the gripper now
+        moves slower than gripper_still, and the object a grasp closes on is between the pads (a
+        soft toy can stop the fingers before both pads touch)."""
+        s = self.gripper_steps[step]
+        if np.float32(s.position) != np.float32(self._sent) or k <= self._sent_frame:
             return False
-        holding = self.gripper_steps[step]
-        return holding is None or self.is_held is None or self.is_held(holding)
+        if gripper_speed(self.robot.station) >= self.gripper_still:
+            return False
+        return s.holding is None or self.is_held is None or self.is_held(s.holding)
 
     def __call__(self, k: int) -> np.ndarray:
         st, ctl = self.robot.station, self.robot.controller
