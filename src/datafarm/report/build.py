@@ -691,10 +691,11 @@ def _figures(folder: Path, metrics: dict[str, Any], spaces: Mapping[str, SpaceRe
     panels = {d: (np.array(v["edges"]), v["counts"]) for d, v in h["descriptors"].items()}
     descriptor_figure(folder / "descriptors.png", panels, REFERENCE)
     hs = h["stroke_duration"]
-    medians = {f"{k} median": s["stroke_duration"]["median"] for k, s in metrics["sources"].items()}
+    ref_median = metrics["sources"][REFERENCE]["stroke_duration"]["median"]
+    lines = {"reference median (s)": ref_median} if np.isfinite(ref_median) else {}
     histogram_figure(
         folder / "stroke_durations.png", "strokes between gripper events", "stroke duration (s)",
-        np.array(hs["edges"]), hs["counts"], REFERENCE, {k: v for k, v in medians.items() if np.isfinite(v)},
+        np.array(hs["edges"]), hs["counts"], REFERENCE, lines,
     )  # fmt: skip
 
 
