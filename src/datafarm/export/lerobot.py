@@ -509,7 +509,7 @@ class LeRobotWriter:
         """Reopen the dataset at root: the state of its committed episodes (info.json's
         `total_episodes`), anything an interrupted commit wrote beyond them dropped."""
         where = self.root / "meta" / "info.json"
-        info = _read_json_object(where)
+        info = read_json_object(where)
         for key in ("codebase_version", "fps", "features"):
             mine = {"codebase_version": self.spec.version, "fps": self.spec.fps, "features": self.features}
             if info.get(key) != mine[key]:
@@ -763,7 +763,8 @@ class LeRobotWriter:
         self._write_info()
 
 
-def _read_json_object(path: Path) -> dict[str, Any]:
+def read_json_object(path: Path) -> dict[str, Any]:
+    """The JSON object in `path` (DataError naming the file when it is unreadable or not an object)."""
     try:
         value = json.loads(path.read_text())
     except (OSError, ValueError) as exc:

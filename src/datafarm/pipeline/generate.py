@@ -66,6 +66,7 @@ from datafarm.export.lerobot import (
     PreparedEpisode,
     check_dataset_root,
     prepare_episode,
+    read_json_object,
 )
 from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import (
@@ -357,16 +358,6 @@ def _provenance(cfg: GenerateConfig, planner: PlannerConfig) -> dict[str, Any]:
 _OPTION_NAMES = {"fmt": "--format", "images": "images (--no-images)"}
 
 
-def _read_json_object(path: Path) -> dict[str, Any]:
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise DataError(f"{path}: cannot be read as JSON ({exc})") from None
-    if not isinstance(value, dict):
-        raise DataError(f"{path}: expected a JSON object")
-    return value
-
-
 def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     """The settings in which this run's provenance `new` differs from the dataset's `old`."""
     diffs = []
@@ -393,7 +384,7 @@ def _open_dataset(
     kind = check_dataset_root(root, overwrite=True)  # OutputError: a file, unwritable, not ours
     if kind != "datafarm" or overwrite:
         return LeRobotWriter(root, spec, overwrite=overwrite, provenance=provenance)
-    old = _read_json_object(root / PROVENANCE_PATH)
+    old = read_json_object(root / PROVENANCE_PATH)
     if old.get("command") != "generate":
         what = "the synthetic reference corpus" if old.get("synthetic") else f"command {old.get('command')!r}"
         raise DataError(
@@ -401,7 +392,7 @@ def _open_dataset(
             "--overwrite replaces it"
         )
     info = root / "meta" / "info.json"
-    committed = int(_read_json_object(info).get("total_episodes", 0)) if info.is_file() else 0
+    committed = int(read_json_object(info).get("total_episodes", 0)) if info.is_file() else 0
     diffs = _differences(old, provenance)
     if diffs and committed:
         raise DataError(
