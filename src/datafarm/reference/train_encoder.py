@@ -696,6 +696,37 @@ def train_encoder(
         return _train_fisher(eps_list, neg_list, cfg, held_out_fraction, progress, dev)
 
 
+def _snapshot(model: torch.nn.Module) -> dict[str, Tensor]:
+    """A CPU copy of the model's weights (the kept epoch's)."""
+    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+
+
+def _result(
+    tr: _Trainer,
+    channel_stats: ChannelStats,
+    history: list[EpochRecord],
+    best: tuple[float, int, dict[str, Tensor], np.ndarray],
+    held_targets: np.ndarray,
+    train_ids: tuple[int, ...],
+    held_ids: tuple[int, ...],
+    **negatives: Any,
+) -> TrainResult:
+    """The `TrainResult` of a run whose kept epoch is best = (score, epoch, weights, held-out
+    descriptor predictions); `negatives`: the objective and negative splits of a Fisher run."""
+    return TrainResult(
+        config=tr.config,
+        encoder_state=best[2],
+        channel_stats=channel_stats,
+        descriptor_norm=tr.norm,
+        history=tuple(history),
+        best_epoch=best[1],
+        heldout_r2=descriptor_r2(best[3], held_targets),
+        train_episodes=train_ids,
+        heldout_episodes=held_ids,
+        **negatives,
+    )
+
+
 def _train(
     episodes: list[np.ndarray],
     cfg: EncoderTrainConfig,
@@ -736,23 +767,12 @@ def _train(
             )
             history.append(rec)
             if best is None or h_loss < best[0]:
-                state = {k: v.detach().cpu().clone() for k, v in tr.model.state_dict().items()}
-                best = (h_loss, epoch, state, pred)
+                best = (h_loss, epoch, _snapshot(tr.model), pred)
             bar.update(
                 task, description=f"epoch {epoch + 1}/{cfg.epochs} loss {loss:.3f} held-out {h_loss:.3f}"
             )
     assert best is not None
-    return TrainResult(
-        config=cfg,
-        encoder_state=best[2],
-        channel_stats=channel_stats,
-        descriptor_norm=tr.norm,
-        history=tuple(history),
-        best_epoch=best[1],
-        heldout_r2=descriptor_r2(best[3], held.targets),
-        train_episodes=train_ids,
-        heldout_episodes=held_ids,
-    )
+    return _result(tr, channel_stats, history, best, held.targets, train_ids, held_ids)
 
 
 # ---------------------------------------------------------------- training with planner negatives
@@ -892,26 +912,15 @@ def _train_fisher(
                 )
             )  # fmt: skip
             if best is None or sil > best[0]:
-                state = {k: v.detach().cpu().clone() for k, v in tr.model.state_dict().items()}
-                best = (sil, epoch, state, pred)
+                best = (sil, epoch, _snapshot(tr.model), pred)
             bar.update(
                 task, description=f"epoch {epoch + 1}/{cfg.epochs} loss {loss:.3f} silhouette {sil:.3f}"
             )
     assert best is not None
-    return TrainResult(
-        config=cfg,
-        encoder_state=best[2],
-        channel_stats=channel_stats,
-        descriptor_norm=tr.norm,
-        history=tuple(history),
-        best_epoch=best[1],
-        heldout_r2=descriptor_r2(best[3], held.targets),
-        train_episodes=train_ids,
-        heldout_episodes=held_ids,
-        objective="fisher",
-        train_negatives=neg.train_ids,
-        heldout_negatives=neg.held_ids,
-    )
+    return _result(
+        tr, channel_stats, history, best, held.targets, train_ids, held_ids,
+        objective="fisher", train_negatives=neg.train_ids, heldout_negatives=neg.held_ids,
+    )  # fmt: skip
 
 
 __all__ = [
