@@ -212,9 +212,9 @@ def test_cli_synth_writes_a_labelled_deterministic_dataset(tmp_path: Path) -> No
     for f in files:
         assert (outs[0] / f).read_bytes() == (outs[1] / f).read_bytes()
     meta = json.loads((outs[0] / "meta/datafarm.json").read_text())
-    assert meta["synthetic"] is True and "STAND-IN" in meta["description"]
+    assert meta["synthetic"] is True and "STAND-IN" in meta["description"] and meta["source"] == "synthetic"
     info = json.loads((outs[0] / "meta/info.json").read_text())
-    assert info["datafarm_source"] == "synthetic" and info["codebase_version"] == "v2.1"
+    assert "datafarm_source" not in info and info["codebase_version"] == "v2.1"
     back = list(read_episodes(outs[0]))
     ref = list(synthesize(2, seed=3))
     assert [e.source for e in back] == ["synthetic:ep000000", "synthetic:ep000001"]

@@ -1,5 +1,16 @@
 """LeRobot dataset writers: v2.1 (the layout openpi's DROID fine-tuning reads) and v3.0.
 
+Two namings of the features (`DatasetSpec.naming`): "openpi" (openpi's DROID fine-tuning
+names, below) and "lerobot" (LeRobot's own DROID names, as its `port_droid` example writes
+them: `observation.images.{exterior_1_left,exterior_2_left,wrist_left}`, `observation.state`
+= joint positions + gripper and its named parts, `action` = commanded joint positions +
+gripper and its named parts `action.joint_position`, `action.joint_velocity`,
+`action.gripper_position`; see `LEROBOT_MEANINGS`). The formats `datafarm generate --format`
+names are in `FORMATS`: "openpi" = v2.1 + openpi names + PNG images in parquet (what openpi's
+pinned LeRobot reads), "lerobot" = v3.0 + LeRobot names + mp4 video (`datafarm.export.video`) +
+quantile statistics q01..q99 (what current LeRobot trains on, pi0.5's QUANTILES normalisation
+included).
+
 Both layouts are written directly with pyarrow and json: the `lerobot` library pulls in heavy
 dependencies (torchvision, av, datasets, huggingface_hub) that this package does not need, and
 the on-disk format is small and documented. The field names below were checked against
@@ -27,6 +38,18 @@ Layout v3.0::
     meta/tasks.parquet         task_index, indexed (pandas metadata) by the task string
     meta/stats.json            statistics aggregated over all episodes
     data/chunk-000/file-000.parquet  many episodes per file
+    videos/<feature>/chunk-000/file-000.mp4  with video: one file per episode and camera (file
+                               index = episode index mod chunks_size); the episode rows name it
+                               (videos/<feature>/chunk_index, file_index, from_timestamp 0,
+                               to_timestamp = length / fps)
+    README.md                  "lerobot" naming: the dataset card, each feature's meaning
+
+info.json holds only fields its reader knows: v2.1 keeps `total_chunks` and `total_videos`
+(fields of v2.1's own info.json, which LeRobot v2.1's `create_empty_dataset_info` writes and
+its metadata exposes; LeRobot >= 0.5 warns about them but refuses v2.1 anyway), v3.0 has
+neither, and a v3.0 dataset's features carry their `fps` (as LeRobot's v2.1 -> v3.0 converter
+writes them). Provenance, the corpus prefix of the readers' episode ids ("source") included,
+lives in `meta/datafarm.json`.
 
 Frame columns (both versions, the names of openpi's DROID example): `joint_position`
 (fixed-size list of 7 float32), `gripper_position` (float32: LeRobot stores shape-(1,)
@@ -71,16 +94,46 @@ import pyarrow.parquet as pq
 from PIL import Image
 
 from datafarm.errors import ConfigError, DataError, InputError, OutputError
+from datafarm.export.video import VideoConfig, encode_mp4, video_feature_info
 from datafarm.jsonutil import check_output_dir
 from datafarm.reference.episode import Episode
 
 Version = Literal["v2.1", "v3.0"]
+Naming = Literal["openpi", "lerobot"]
 IMAGE_KEYS: tuple[str, ...] = ("exterior_image_1_left", "exterior_image_2_left", "wrist_image_left")
 IMAGE_SHAPE: tuple[int, int, int] = (180, 320, 3)  # DROID RLDS resolution (height, width, channel)
 DEFAULT_CHUNK_SIZE = 1000
 V21_DATA_PATH = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
 V30_DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 V30_EPISODES_PATH = "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+V30_VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+CARD_PATH = "README.md"
+# openpi camera feature -> LeRobot's name for it (port_droid.py: "Initially called wrist_image_left").
+LEROBOT_IMAGE_FEATURES: dict[str, str] = {
+    "exterior_image_1_left": "observation.images.exterior_1_left",
+    "exterior_image_2_left": "observation.images.exterior_2_left",
+    "wrist_image_left": "observation.images.wrist_left",
+}
+# What each vector feature of the "lerobot" naming holds (the card and meta/datafarm.json say it).
+LEROBOT_MEANINGS: dict[str, str] = {
+    "observation.state": "measured joint positions (7, rad) then gripper position (0 open, 1 closed)",
+    "observation.state.joint_position": "measured joint positions (7, rad)",
+    "observation.state.gripper_position": "measured gripper position (0 open, 1 closed)",
+    "observation.state.cartesian_position": "end-effector pose [x, y, z (m), roll, pitch, yaw (rad)]",
+    "action": "action.joint_position then action.gripper_position (LeRobot's DROID convention)",
+    "action.joint_position": (
+        "commanded joint positions (7, rad): the measured joint positions plus the delta the joint "
+        "velocity action commands (0.2 rad per unit, scaled down by the largest entry above 1)"
+    ),
+    "action.joint_velocity": (
+        "DROID joint-velocity action (7): (q_next - q) / 0.2 per 15 Hz step, in [-1, 1]; the "
+        "action space pi0.5-DROID was trained on"
+    ),
+    "action.gripper_position": "commanded gripper position (0 open, 1 closed)",
+}
+# Quantiles of the statistics, LeRobot's DEFAULT_QUANTILES (lerobot/datasets/compute_stats.py),
+# stored as q01, q10, q50, q90, q99: pi0.5's QUANTILES normalisation reads q01 and q99.
+QUANTILES: tuple[float, ...] = (0.01, 0.10, 0.50, 0.90, 0.99)
 PROVENANCE_PATH = "meta/datafarm.json"  # written by every datafarm writer: marks a dataset as ours
 INDEX_FEATURES = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 # lerobot's check_timestamps_sync tolerance: timestamps must sit on the 1/fps grid.
@@ -104,7 +157,11 @@ class DatasetSpec:
     action_dim: width of `actions` (8 = 7 joint velocities + gripper position).
     chunks_size: v2.1 episodes per chunk folder; v3.0 files per chunk folder.
     episodes_per_file: v3.0 only, episodes per data file before a new file is started.
-    source_prefix: written to info.json as "datafarm_source" (the readers' episode-id prefix).
+    source_prefix: written to meta/datafarm.json as "source" (the readers' episode-id prefix).
+    naming: "openpi" (openpi's DROID names) or "lerobot" (LeRobot's DROID names; v3.0 only,
+      action_dim 8). Image keys are openpi's camera names either way; "lerobot" renames them.
+    video: store images as mp4 with these settings (v3.0 only); None: PNG inside the parquet.
+    quantiles: quantile levels added to every statistic (q01 ... as LeRobot names them).
     """
 
     version: Version = "v2.1"
@@ -117,10 +174,21 @@ class DatasetSpec:
     chunks_size: int = DEFAULT_CHUNK_SIZE
     episodes_per_file: int = 50
     source_prefix: str | None = None
+    naming: Naming = "openpi"
+    video: VideoConfig | None = None
+    quantiles: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if self.version not in ("v2.1", "v3.0"):
             raise ConfigError(f"version must be 'v2.1' or 'v3.0', got {self.version!r}")
+        if self.naming not in ("openpi", "lerobot"):
+            raise ConfigError(f"naming must be 'openpi' or 'lerobot', got {self.naming!r}")
+        if self.version != "v3.0" and (self.naming == "lerobot" or self.video is not None):
+            raise ConfigError("the 'lerobot' naming and video are written in LeRobot v3.0 only")
+        if self.naming == "lerobot" and self.action_dim != 8:
+            raise ConfigError(f"the 'lerobot' naming needs action_dim 8, got {self.action_dim}")
+        if any(not 0.0 < q < 1.0 for q in self.quantiles):
+            raise ConfigError(f"quantiles must lie in (0, 1), got {self.quantiles}")
         if self.fps <= 0:
             raise ConfigError(f"fps must be positive, got {self.fps}")
         if len(self.image_shape) != 3 or self.image_shape[2] != 3 or min(self.image_shape) <= 0:
@@ -135,24 +203,73 @@ class DatasetSpec:
 # Features: info.json entries, Arrow types, Hugging Face `datasets` descriptions
 
 
+def image_feature(key: str, spec: DatasetSpec) -> str:
+    """The feature name of camera `key` (openpi's name) in the spec's naming."""
+    if spec.naming == "openpi":
+        return key
+    return LEROBOT_IMAGE_FEATURES.get(key, f"observation.images.{key}")
+
+
+_JOINTS = [f"joint_{i}" for i in range(7)]
+_POSE = ["x", "y", "z", "roll", "pitch", "yaw"]
+
+
+def _vector_features(spec: DatasetSpec) -> dict[str, tuple[int, Any]]:
+    """name -> (width, names) of the vector features of the spec's naming."""
+    if spec.naming == "openpi":
+        vec: dict[str, tuple[int, Any]] = {
+            "joint_position": (7, ["joint_position"]),
+            "gripper_position": (1, ["gripper_position"]),
+            "actions": (spec.action_dim, ["actions"]),
+        }
+        if spec.cartesian:
+            vec["cartesian_position"] = (6, ["cartesian_position"])
+        return vec
+    # port_droid.py's names, {"axes": [...]} included
+    vec = {
+        "observation.state": (8, {"axes": [*_JOINTS, "gripper"]}),
+        "observation.state.joint_position": (7, {"axes": _JOINTS}),
+        "observation.state.gripper_position": (1, {"axes": ["gripper"]}),
+    }
+    if spec.cartesian:
+        vec["observation.state.cartesian_position"] = (6, {"axes": _POSE})
+    vec |= {
+        "action": (8, {"axes": [*_JOINTS, "gripper"]}),
+        "action.joint_position": (7, {"axes": _JOINTS}),
+        "action.joint_velocity": (7, {"axes": _JOINTS}),
+        "action.gripper_position": (1, {"axes": ["gripper"]}),
+    }
+    return vec
+
+
 def features_of(spec: DatasetSpec) -> dict[str, dict[str, Any]]:
     """The `features` entry of meta/info.json, in column order (images first, as openpi)."""
     feats: dict[str, dict[str, Any]] = {}
     for key in spec.image_keys:
-        feats[key] = {
-            "dtype": "image",
-            "shape": list(spec.image_shape),
-            "names": ["height", "width", "channel"],
-        }
-    feats["joint_position"] = {"dtype": "float32", "shape": [7], "names": ["joint_position"]}
-    feats["gripper_position"] = {"dtype": "float32", "shape": [1], "names": ["gripper_position"]}
-    feats["actions"] = {"dtype": "float32", "shape": [spec.action_dim], "names": ["actions"]}
-    if spec.cartesian:
-        feats["cartesian_position"] = {"dtype": "float32", "shape": [6], "names": ["cartesian_position"]}
+        names = ["height", "width", "channel" if spec.naming == "openpi" else "channels"]
+        feats[image_feature(key, spec)] = {"dtype": "image", "shape": list(spec.image_shape), "names": names}
+        if spec.video is not None:
+            info = video_feature_info(spec.video, spec.image_shape, spec.fps)
+            feats[image_feature(key, spec)] |= {"dtype": "video", "info": info}
+    for key, (width, names) in _vector_features(spec).items():
+        feats[key] = {"dtype": "float32", "shape": [width], "names": names}
     feats["timestamp"] = {"dtype": "float32", "shape": [1], "names": None}
     for key in INDEX_FEATURES[1:]:
         feats[key] = {"dtype": "int64", "shape": [1], "names": None}
+    if spec.version == "v3.0":
+        for ft in feats.values():
+            if ft["dtype"] != "video":
+                ft["fps"] = spec.fps
     return feats
+
+
+def stat_keys(spec: DatasetSpec) -> tuple[str, ...]:
+    """The statistics of every feature: min, max, mean, std, count, then q01 ... (LeRobot's names)."""
+    return STAT_KEYS + tuple(_quantile_name(q) for q in spec.quantiles)
+
+
+def _quantile_name(q: float) -> str:
+    return f"q{round(q * 100):02d}"
 
 
 _IMAGE_STRUCT = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
@@ -177,7 +294,9 @@ def _hf_feature(ft: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def frame_schema(features: Mapping[str, Mapping[str, Any]]) -> pa.Schema:
-    """Arrow schema of the data files, with the `datasets` description as schema metadata."""
+    """Arrow schema of the data files (video features live in mp4 files, not here), with the
+    `datasets` description as schema metadata."""
+    features = {k: ft for k, ft in features.items() if ft["dtype"] != "video"}
     fields = [pa.field(k, _arrow_type(ft)) for k, ft in features.items()]
     hf = {"info": {"features": {k: _hf_feature(ft) for k, ft in features.items()}}}
     return pa.schema(fields, metadata={b"huggingface": json.dumps(hf).encode()})
@@ -187,16 +306,33 @@ def frame_schema(features: Mapping[str, Mapping[str, Any]]) -> pa.Schema:
 # Statistics (per feature: min, max, mean, std, count), as lerobot's compute_episode_stats
 
 
-def _vector_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """x: (T,) or (T, D) -> stats of shape (1,) or (D,), count (1,)."""
+def _vector_stats(x: np.ndarray, quantiles: Sequence[float] = ()) -> dict[str, np.ndarray]:
+    """x: (T,) or (T, D) -> stats of shape (1,) or (D,), count (1,).
+
+    Quantiles are exact (numpy's linear interpolation between order statistics); LeRobot's
+    `RunningQuantileStats` interpolates in a 5,000-bin histogram, within (max - min) / 5000.
+    """
     x2 = x.reshape(len(x), -1).astype(np.float64)  # (T, D)
-    return {
+    stats = {
         "min": x2.min(axis=0),
         "max": x2.max(axis=0),
         "mean": x2.mean(axis=0),
         "std": x2.std(axis=0),
         "count": np.array([len(x2)], dtype=np.int64),
     }
+    for q in quantiles:
+        stats[_quantile_name(q)] = np.quantile(x2, q, axis=0)
+    return stats
+
+
+def _histogram_quantile(hist: np.ndarray, q: float) -> float:
+    """The q-quantile (numpy's linear method) of the values whose counts per level are hist (256,)."""
+    cum = np.cumsum(hist)  # (256,)
+    pos = q * (int(cum[-1]) - 1)
+    lo, frac = math.floor(pos), pos - math.floor(pos)
+    v_lo = int(np.searchsorted(cum, lo, side="right"))
+    v_hi = int(np.searchsorted(cum, lo + 1, side="right")) if frac > 0 else v_lo
+    return (v_lo + frac * (v_hi - v_lo)) / 255
 
 
 def _sample_count(n: int) -> int:
@@ -204,7 +340,7 @@ def _sample_count(n: int) -> int:
     return min(n, max(100, min(int(n**0.75), 10_000)))
 
 
-def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
+def _image_stats(images: np.ndarray, quantiles: Sequence[float] = ()) -> dict[str, np.ndarray]:
     """images: (T, H, W, 3) uint8 -> per-channel stats (3, 1, 1) in [0, 1] over sampled frames.
 
     From each channel's histogram of the 256 levels: integer sums, exact in Python integers,
@@ -214,7 +350,8 @@ def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
     idx = np.round(np.linspace(0, len(images) - 1, _sample_count(len(images)))).astype(int)
     x = images[idx]  # (N, H, W, 3) uint8
     level = np.arange(256, dtype=np.int64)
-    out: dict[str, list[float]] = {"min": [], "max": [], "mean": [], "std": []}
+    names = ("min", "max", "mean", "std", *map(_quantile_name, quantiles))
+    out: dict[str, list[float]] = {k: [] for k in names}
     for c in range(3):
         hist = np.bincount(x[..., c].reshape(-1), minlength=256)  # (256,)
         seen = np.flatnonzero(hist)
@@ -223,6 +360,8 @@ def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
         out["max"].append(int(seen[-1]) / 255)
         out["mean"].append(s1 / (255 * n))
         out["std"].append(math.sqrt((n * s2 - s1 * s1) / (255 * n) ** 2))
+        for q in quantiles:
+            out[_quantile_name(q)].append(_histogram_quantile(hist, q))
     stats = {k: np.array(v).reshape(3, 1, 1) for k, v in out.items()}
     stats["count"] = np.array([len(idx)], dtype=np.int64)
     return stats
@@ -231,7 +370,12 @@ def _image_stats(images: np.ndarray) -> dict[str, np.ndarray]:
 def aggregate_stats(
     parts: Sequence[Mapping[str, Mapping[str, np.ndarray]]],
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Combine per-episode statistics: count-weighted mean, pooled variance, min of mins, ..."""
+    """Combine per-episode statistics: count-weighted mean, pooled variance, min of mins, ...
+
+    Quantiles as LeRobot aggregates them (`aggregate_feature_stats`): the dataset's quantiles
+    cannot be recovered from the episodes', so q <= 50 takes the episodes' minimum and q > 50
+    their maximum, an envelope of the episodes' estimates.
+    """
     out: dict[str, dict[str, np.ndarray]] = {}
     for key in parts[0]:
         counts = np.array([float(p[key]["count"][0]) for p in parts])  # (E,)
@@ -247,6 +391,9 @@ def aggregate_stats(
             "std": np.sqrt(np.maximum(var, 0.0)),
             "count": np.array([int(counts.sum())], dtype=np.int64),
         }
+        for name in [k for k in parts[0][key] if k[0] == "q" and k[1:].isdigit()]:
+            qs = np.stack([p[key][name] for p in parts])  # (E, ...)
+            out[key][name] = qs.min(axis=0) if int(name[1:]) <= 50 else qs.max(axis=0)
     return out
 
 
@@ -299,6 +446,7 @@ class PreparedEpisode:
     stats: dict[str, dict[str, np.ndarray]]
     length: int
     task: str
+    videos: dict[str, bytes] = field(default_factory=dict)  # video feature -> mp4 bytes
 
 
 def _check_shape(arr: np.ndarray, shape: tuple[int, ...], name: str, source: str) -> None:
@@ -357,30 +505,63 @@ def prepare_episode(
         raise InputError(
             f"episode {src!r}: images {sorted(images)}, the dataset declares {list(spec.image_keys)}"
         )
+    videos: dict[str, bytes] = {}
     for key in spec.image_keys:
         img = np.asarray(images[key])
         _check_shape(img, (T, *spec.image_shape), key, src)
         if img.dtype != np.uint8:
             raise InputError(f"episode {src!r}: field {key!r} must be uint8, got {img.dtype}")
-        cols[key], stats[key] = _image_column(img), _image_stats(img)
-    vectors: dict[str, np.ndarray] = {
-        "joint_position": ep.joint_position,
-        "gripper_position": ep.gripper_position,
-        "actions": ep.actions,
-    }
-    if spec.cartesian:
-        if ep.cartesian_position is None:
-            raise InputError(f"episode {src!r}: field 'cartesian_position' is missing")
-        vectors["cartesian_position"] = ep.cartesian_position
-    for key, x in vectors.items():
+        name = image_feature(key, spec)
+        stats[name] = _image_stats(img, spec.quantiles)
+        if spec.video is not None:
+            videos[name] = encode_mp4(img, spec.fps, spec.video)
+        else:
+            cols[name] = _image_column(img)
+    if spec.cartesian and ep.cartesian_position is None:
+        raise InputError(f"episode {src!r}: field 'cartesian_position' is missing")
+    for key, x in episode_vectors(ep, spec).items():
         x32 = x.astype(np.float32)
         cols[key] = pa.array(x32) if x.ndim == 1 else _vector_column(x32, x.shape[1])
-        stats[key] = _vector_stats(x32)
+        stats[key] = _vector_stats(x32, spec.quantiles)
     ts = _check_timestamps(ep.timestamp, spec.fps, src)
-    cols["timestamp"], stats["timestamp"] = pa.array(ts), _vector_stats(ts)
+    cols["timestamp"], stats["timestamp"] = pa.array(ts), _vector_stats(ts, spec.quantiles)
     cols["frame_index"] = pa.array(np.arange(T, dtype=np.int64))
-    stats["frame_index"] = _vector_stats(np.arange(T))
-    return PreparedEpisode(columns=cols, stats=stats, length=T, task=ep.instruction)
+    stats["frame_index"] = _vector_stats(np.arange(T), spec.quantiles)
+    return PreparedEpisode(columns=cols, stats=stats, length=T, task=ep.instruction, videos=videos)
+
+
+def episode_vectors(ep: Episode, spec: DatasetSpec) -> dict[str, np.ndarray]:
+    """The vector features of one episode in the spec's naming, each (T,) or (T, D).
+
+    "lerobot": observation.state (T, 8) = [q, gripper]; action.joint_velocity (T, 7) and
+    action.gripper_position (T,) are the episode's actions; action.joint_position (T, 7) = q +
+    the delta the velocity commands (`datafarm.sim.droid.joint_velocity_to_delta`); action (T, 8)
+    = [action.joint_position, action.gripper_position] (port_droid.py's `action`).
+    """
+    assert ep.actions is not None
+    if spec.naming == "openpi":
+        vec = {"joint_position": ep.joint_position, "gripper_position": ep.gripper_position}
+        vec["actions"] = ep.actions
+        if spec.cartesian:
+            vec["cartesian_position"] = ep.cartesian_position  # type: ignore[assignment]
+        return vec
+    from datafarm.sim.droid import joint_velocity_to_delta
+
+    q, g = ep.joint_position, ep.gripper_position  # (T, 7), (T,)
+    target = q + joint_velocity_to_delta(ep.actions[:, :7])  # (T, 7)
+    vec = {
+        "observation.state": np.concatenate([q, g[:, None]], axis=1),
+        "observation.state.joint_position": q,
+        "observation.state.gripper_position": g,
+    }
+    if spec.cartesian:
+        vec["observation.state.cartesian_position"] = ep.cartesian_position  # type: ignore[assignment]
+    return vec | {
+        "action": np.concatenate([target, ep.actions[:, 7:8]], axis=1),
+        "action.joint_position": target,
+        "action.joint_velocity": ep.actions[:, :7],
+        "action.gripper_position": ep.actions[:, 7],
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -495,13 +676,21 @@ class LeRobotWriter:
 
     def _prepare_root(self, kind: str) -> None:
         if kind == "datafarm":
-            for sub in ("meta", "data"):
+            for sub in ("meta", "data", "videos"):
                 shutil.rmtree(self.root / sub, ignore_errors=True)
+            (self.root / CARD_PATH).unlink(missing_ok=True)
         self.root.mkdir(parents=True, exist_ok=True)
 
     def write_provenance(self, provenance: Mapping[str, Any]) -> None:
-        """(Re)write `meta/datafarm.json` atomically."""
-        _atomic_bytes(self.root / PROVENANCE_PATH, _json(dict(provenance)))
+        """(Re)write `meta/datafarm.json` atomically: `provenance`, the spec's "source" prefix
+        and, in the "lerobot" naming, what each feature holds (also in the dataset card)."""
+        record = dict(provenance)
+        if self.spec.source_prefix is not None:
+            record["source"] = self.spec.source_prefix
+        if self.spec.naming == "lerobot":
+            record["feature_meanings"] = {k: v for k, v in LEROBOT_MEANINGS.items() if k in self.features}
+            _atomic_bytes(self.root / CARD_PATH, dataset_card(self.spec, self.features).encode())
+        _atomic_bytes(self.root / PROVENANCE_PATH, _json(record))
 
     # ----- resuming: the committed state read back from disk
 
@@ -556,7 +745,7 @@ class LeRobotWriter:
                 {"episode_index": r["episode_index"], "tasks": r["tasks"], "length": r["length"]}
             )
             st.episode_stats.append(
-                {k: {s: np.asarray(r[f"stats/{k}/{s}"]) for s in STAT_KEYS} for k in self.features}
+                {k: {s: np.asarray(r[f"stats/{k}/{s}"]) for s in stat_keys(self.spec)} for k in self.features}
             )
         if n:
             tasks = pq.read_table(self.root / "meta" / "tasks.parquet").to_pylist()
@@ -572,6 +761,10 @@ class LeRobotWriter:
                 file_key = (int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1]))
                 if file_key > key or not n:  # written by a commit that did not finish
                     path.unlink()
+        for path in self.root.glob("videos/*/chunk-*/file-*.mp4"):  # one file per episode
+            chunk, file = int(path.parent.name.split("-")[1]), int(path.stem.split("-")[1])
+            if chunk * self.spec.chunks_size + file >= n:
+                path.unlink()
 
     @property
     def total_episodes(self) -> int:
@@ -604,10 +797,12 @@ class LeRobotWriter:
         """Append episodes already checked and encoded by `prepare_episode` (with this writer's
         spec), committed at once; returns their episode indices."""
         expected = {f.name for f in self.schema} - {"episode_index", "index", "task_index"}
+        videos = {k for k, ft in self.features.items() if ft["dtype"] == "video"}
         for p in prepared:
-            if set(p.columns) != expected:
+            if set(p.columns) != expected or set(p.videos) != videos:
                 raise InputError(
-                    f"prepared episode has fields {sorted(p.columns)}, the dataset has {sorted(expected)}"
+                    f"prepared episode has fields {sorted([*p.columns, *p.videos])}, the dataset has "
+                    f"{sorted(expected | videos)}"
                 )
         try:
             if self.spec.version == "v2.1":
@@ -633,7 +828,7 @@ class LeRobotWriter:
     def _full_stats(self, p: PreparedEpisode, table: pa.Table) -> dict[str, dict[str, np.ndarray]]:
         stats = dict(p.stats)
         for key in ("episode_index", "index", "task_index"):
-            stats[key] = _vector_stats(table.column(key).to_numpy())
+            stats[key] = _vector_stats(table.column(key).to_numpy(), self.spec.quantiles)
         return {k: stats[k] for k in self.features}
 
     def _record(self, p: PreparedEpisode, stats: dict[str, dict[str, np.ndarray]]) -> dict[str, Any]:
@@ -673,9 +868,7 @@ class LeRobotWriter:
                 "splits": {"train": f"0:{n}"} if n else {},
                 "data_path": V30_DATA_PATH,
             }
-        info |= {"video_path": None, "features": self.features}
-        if spec.source_prefix is not None:
-            info["datafarm_source"] = spec.source_prefix
+        info |= {"video_path": V30_VIDEO_PATH if spec.video else None, "features": self.features}
         _atomic_bytes(self.root / "meta" / "info.json", _json(info))
 
     # ----- v2.1: one parquet file per episode, jsonl metadata
@@ -725,10 +918,28 @@ class LeRobotWriter:
             "meta/episodes/chunk_index": chunk,
             "meta/episodes/file_index": file,
         }
+        for key in p.videos:
+            chunk_v, file_v = self._video_file(episode["episode_index"])
+            row |= {
+                f"videos/{key}/chunk_index": chunk_v,
+                f"videos/{key}/file_index": file_v,
+                f"videos/{key}/from_timestamp": 0.0,
+                f"videos/{key}/to_timestamp": p.length / self.spec.fps,
+            }
         for key, st in _jsonable_stats(stats).items():
-            for name in STAT_KEYS:
+            for name in stat_keys(self.spec):
                 row[f"stats/{key}/{name}"] = st[name]
         return row
+
+    def _video_file(self, episode_index: int) -> tuple[int, int]:
+        """(chunk, file) of an episode's video files: one file per episode and camera."""
+        return divmod(episode_index, self.spec.chunks_size)
+
+    def _write_videos(self, p: PreparedEpisode, episode_index: int) -> None:
+        chunk, file = self._video_file(episode_index)
+        for key, data in p.videos.items():
+            path = V30_VIDEO_PATH.format(video_key=key, chunk_index=chunk, file_index=file)
+            _atomic_bytes(self.root / path, data)
 
     def _write_v30_file(self) -> None:
         chunk, file = self._state.file_key
@@ -746,6 +957,7 @@ class LeRobotWriter:
                 self._next_file()
             touched = True
             index = len(self._state.episodes)
+            self._write_videos(p, index)  # before the metadata that lists them
             table = self._table(p, index, self.total_frames)
             stats = self._full_stats(p, table)
             episode = self._record(p, stats)
@@ -761,6 +973,35 @@ class LeRobotWriter:
         total = aggregate_stats(self._state.episode_stats)
         _atomic_bytes(self.root / "meta" / "stats.json", _json(_jsonable_stats(total)))
         self._write_info()
+
+
+def dataset_card(spec: DatasetSpec, features: Mapping[str, Mapping[str, Any]]) -> str:
+    """README.md of a "lerobot"-named dataset: what it is and what each feature holds."""
+    lines = [
+        "---",
+        "tags: [LeRobot, datafarm, simulation]",
+        "configs:",
+        "- config_name: default",
+        "  data_files: data/*/*.parquet",
+        "---",
+        "",
+        "# datafarm demonstrations (simulated DROID station)",
+        "",
+        f"LeRobot {spec.version} dataset written by datafarm: a Franka Panda with a Robotiq 2F-85 in "
+        f"MuJoCo, {spec.fps} Hz, feature names as LeRobot's DROID port. Provenance (task, planner, "
+        "seeds, datafarm version) is in `meta/datafarm.json`.",
+        "",
+        "| feature | holds |",
+        "| --- | --- |",
+    ]
+    for key, ft in features.items():
+        if ft["dtype"] in ("video", "image"):
+            h, w = ft["shape"][:2]
+            meaning = f"camera {key.rsplit('.', 1)[-1]}, {h} x {w} RGB ({ft['dtype']})"
+        else:
+            meaning = LEROBOT_MEANINGS.get(key, "LeRobot's index column")
+        lines.append(f"| `{key}` | {meaning} |")
+    return "\n".join(lines) + "\n"
 
 
 def read_json_object(path: Path) -> dict[str, Any]:
@@ -833,6 +1074,7 @@ __all__ = [
     "V21_DATA_PATH",
     "V30_DATA_PATH",
     "V30_EPISODES_PATH",
+    "V30_VIDEO_PATH",
     "DatasetSpec",
     "LeRobotWriter",
     "aggregate_stats",

@@ -59,6 +59,7 @@ import numpy as np
 
 from datafarm import __version__
 from datafarm.errors import ConfigError, DataError, DatafarmError, InputError, RunInterruptedError
+from datafarm.export.formats import DEFAULT_FORMAT, check_format, spec_for
 from datafarm.export.lerobot import (
     PROVENANCE_PATH,
     DatasetSpec,
@@ -87,7 +88,6 @@ from datafarm.tasks.scenes import TASKS, generation_seeds, sample_scene
 
 log = logging.getLogger(__name__)
 
-FORMATS = {"v21": "v2.1", "v30": "v3.0"}
 STAGES = ("plan", "execute", "render", "write")
 # GenerateConfig fields that decide a dataset's content: a resumed run must share them
 # (n, max_attempts and workers may change: the dataset holds the first successes in seed order).
@@ -102,7 +102,7 @@ class GenerateConfig:
     mode: str = "raw"
     n: int = 20
     seed: int = 0
-    fmt: str = "v21"
+    fmt: str = DEFAULT_FORMAT
     images: bool = True
     max_attempts: int | None = None
     overwrite: bool = False
@@ -114,8 +114,7 @@ class GenerateConfig:
             raise InputError(f"--task must be one of {list(TASKS)}, got {self.task!r}")
         if self.mode not in MODES:
             raise InputError(f"--mode must be one of {list(MODES)}, got {self.mode!r}")
-        if self.fmt not in FORMATS:
-            raise InputError(f"--format must be one of {sorted(FORMATS)}, got {self.fmt!r}")
+        check_format(self.fmt)
         if self.n < 1:
             raise InputError(f"--n must be >= 1, got {self.n}")
         if self.workers < 1:
@@ -462,7 +461,7 @@ def generate(
     n: int = 20,
     seed: int = 0,
     out: str | Path = "dataset",
-    fmt: str = "v21",
+    fmt: str = DEFAULT_FORMAT,
     model: str | None = None,
     images: bool = True,
     progress: Callable[[int, int, AttemptRecord], None] | None = None,
@@ -492,12 +491,7 @@ def generate(
     cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers)
     check_mode(mode, model is not None)
     seeds = generation_seeds(cfg.attempts, seed)  # InputError if they would reach evaluation seeds
-    spec = DatasetSpec(
-        version=FORMATS[fmt],  # type: ignore[arg-type]
-        image_keys=tuple(IMAGE_FEATURES.values()) if images else (),
-        cartesian=True,
-        source_prefix="datafarm",
-    )
+    spec = spec_for(fmt, tuple(IMAGE_FEATURES.values()) if images else (), source_prefix="datafarm")
     root = Path(out)
     check_dataset_root(root, overwrite=True)  # a file, unwritable or not ours: before the model loads
     reference = ReferenceModel.load(model) if model is not None else None

@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 
 Format = Literal["auto", "lerobot", "rlds"]
 INFO_PATH = "meta/info.json"
+PROVENANCE_PATH = "meta/datafarm.json"  # datafarm's writers' provenance (export.lerobot)
 V21_EPISODES_PATH = "meta/episodes.jsonl"
 V21_TASKS_PATH = "meta/tasks.jsonl"
 V30_EPISODES_GLOB = "meta/episodes/chunk-*/file-*.parquet"
@@ -116,7 +117,7 @@ class LeRobotInfo:
     data_path: str  # template relative to root
     chunks_size: int
     features: Mapping[str, Any]
-    source_prefix: str | None  # optional "datafarm_source" key of info.json
+    source_prefix: str | None  # meta/datafarm.json's "source" (older: info.json's "datafarm_source")
 
     @property
     def is_v3(self) -> bool:
@@ -170,8 +171,18 @@ def load_info(root: str | Path) -> LeRobotInfo:
         data_path=str(_info_field(info, "data_path", where)),
         chunks_size=chunks_size,
         features=features,
-        source_prefix=info.get("datafarm_source"),
+        source_prefix=_source_prefix(root) or info.get("datafarm_source"),
     )
+
+
+def _source_prefix(root: Path) -> str | None:
+    """The "source" prefix datafarm's writers record in meta/datafarm.json, if any."""
+    path = root / PROVENANCE_PATH
+    if not path.is_file():
+        return None
+    record = _load_json(path)
+    source = record.get("source") if isinstance(record, dict) else None
+    return source if isinstance(source, str) else None
 
 
 def detect_features(info: LeRobotInfo) -> FeatureMap:
@@ -737,7 +748,7 @@ def read_episodes(
       it by reason in the returned stream's `.report` (and logs a warning).
     max_episodes: stop after this many valid episodes (later files are never opened).
     features: the LeRobot column names; default: the preset detected from meta/info.json.
-    source_prefix: the corpus part of Episode.source; default: info.json's "datafarm_source",
+    source_prefix: the corpus part of Episode.source; default: meta/datafarm.json's "source",
       else the preset's ("droid", "datafarm").
     Episodes are validated against the dataset's declared fps (15 Hz for RLDS).
     """
