@@ -292,6 +292,82 @@ def _replay_line(e: object) -> str:
     )
 
 
+@app.command("evaluate")
+def evaluate_cmd(
+    policy: str = typer.Option(..., "--policy", help="ws://HOST:PORT, replay:DATASET or lerobot:PATH."),
+    out: str = typer.Option(..., "--out", help="Folder for trials, videos and the summary."),
+    task: str | None = typer.Option(None, "--task", help="plate, tray or sort (default: the dataset's)."),
+    trials: int = typer.Option(20, "--trials", min=1, help="Trials (scenes) to run."),
+    first_trial: int = typer.Option(0, "--first-trial", min=0, help="Skip this many scenes first."),
+    scenes: str | None = typer.Option(
+        None, "--scenes", help="Take the scenes from this generated dataset's episodes (default: eval seeds)."
+    ),
+    convention: str = typer.Option(
+        "droid",
+        "--convention",
+        help="Replay only; a wrong one shows the check fail: positions, inverted-gripper.",
+    ),
+    open_loop_horizon: int = typer.Option(8, "--open-loop-horizon", min=1, help="Chunk rows per request."),
+    max_frames: int | None = typer.Option(None, "--max-frames", min=1, help="15 Hz frames per trial."),
+    no_video: bool = typer.Option(False, "--no-video", help="Write no mp4 of the exterior camera."),
+    video_every: int = typer.Option(2, "--video-every", min=1, help="Film every N-th frame (2: 7.5 fps)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes running trials side by side."),
+    retry_failed: bool = typer.Option(False, "--retry-failed", help="Run failed trials on disk again."),
+) -> None:
+    """Score a policy on a task in simulation through DROID's interface (openpi's DROID client).
+
+    Re-running the same command resumes it; the summary covers every run under --out."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
+
+    from datafarm.evaluate.run import EvaluateConfig, evaluate, summary_table
+
+    cfg = EvaluateConfig(
+        policy, task, trials, first_trial, scenes, convention, open_loop_horizon, max_frames,
+        not no_video, video_every, workers, retry_failed,
+    )  # fmt: skip
+    bar = Progress("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    job = bar.add_task("trials", total=trials)
+
+    def on_trial(done: int, total: int, rec: dict | None) -> None:
+        if rec is None:
+            if done:
+                typer.echo(f"resuming {out}: found {done} of {total} trials")
+            bar.update(job, completed=done, total=total)
+            bar.start()
+            return
+        what = "success" if rec["success"] else ("failed: " + rec["reason"] if rec["reason"] else "failure")
+        bar.console.print(f"trial {rec['trial']} (seed {rec['seed']}): {what}, {rec['wall_s']:.0f} s")
+        bar.update(job, completed=done)
+
+    try:
+        with _interruptible(f"{out}: evaluating"):
+            mine, runs = evaluate(cfg, out, on_trial)
+    finally:
+        bar.stop()
+    Console().print(summary_table([mine]))
+    typer.echo(f"trials in {mine.folder}; every run under {out}: {Path(out) / 'summary.md'} ({len(runs)})")
+
+
+@app.command("serve")
+def serve_cmd(
+    policy: str = typer.Option(..., "--policy", help="replay:DATASET or lerobot:PATH."),
+    host: str = typer.Option("0.0.0.0", "--host", help="Address to listen on."),
+    port: int = typer.Option(8000, "--port", min=0, help="Port (0: any free one, printed)."),
+    convention: str = typer.Option(
+        "droid", "--convention", help="Replay only: droid, positions, inverted-gripper."
+    ),
+) -> None:
+    """Serve a policy over openpi's websocket protocol (for `datafarm evaluate --policy ws://...`)."""
+    from datafarm.evaluate.serve import serve_policy
+
+    server = serve_policy(policy, host, port, convention)
+    typer.echo(f"serving {policy} on ws://{host}:{server.socket.getsockname()[1]}")
+    sys.stdout.flush()
+    with _interruptible(f"serving {policy}"):
+        server.serve_forever()
+
+
 def parse_indices(text: str) -> list[int]:
     """Episode indices from "0,2,5" or "0-9" (or both, "0-3,7"); InputError naming --episodes."""
     out: list[int] = []

@@ -42,3 +42,9 @@ class OutputError(DatafarmError, OSError):
 
 class RunInterruptedError(DatafarmError):
     """The user interrupted a run (Ctrl-C); the CLI exits 130 (128 + SIGINT) with this message."""
+
+
+class PolicyError(DatafarmError):
+    """A policy failed during a rollout: its server is gone or answered with an error, or its
+    action chunk has the wrong shape or non-finite values (an evaluation records the trial as
+    failed with this message and goes on)."""
