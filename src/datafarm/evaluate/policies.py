@@ -182,6 +182,18 @@ def parse_policy(text: str) -> PolicySpec:
     raise InputError(f"--policy must be ws://HOST:PORT, replay:DATASET or lerobot:PATH, got {text!r}")
 
 
+def check_available(spec: PolicySpec) -> None:
+    """ConfigError before any work when a LeRobot policy is asked for and `lerobot` is missing."""
+    if spec.kind == "lerobot":
+        import importlib.util
+
+        if importlib.util.find_spec("lerobot") is None:
+            raise ConfigError(
+                f"--policy lerobot:{spec.target}: the `lerobot` package is not installed "
+                "(pip install lerobot)"
+            )
+
+
 def load_policy(spec: PolicySpec, convention: str = "droid") -> Policy:
     """The policy a spec names, connected or loaded."""
     if spec.kind == "ws":

@@ -35,7 +35,14 @@ import numpy as np
 
 from datafarm.errors import ConfigError, DataError, InputError, OutputError, PolicyError
 from datafarm.evaluate.env import EnvConfig, Rollout, rollout
-from datafarm.evaluate.policies import REPLAY_CONVENTIONS, Policy, PolicySpec, load_policy, parse_policy
+from datafarm.evaluate.policies import (
+    REPLAY_CONVENTIONS,
+    Policy,
+    PolicySpec,
+    check_available,
+    load_policy,
+    parse_policy,
+)
 from datafarm.evaluate.stats import wilson_interval
 from datafarm.jsonutil import check_output_dir, write_json_atomic
 from datafarm.pipeline.replay import dataset_task, episode_starts
@@ -358,6 +365,7 @@ def evaluate(
 
     progress(done, total, record): once before the first trial (record None), then per trial."""
     out = check_output_dir(Path(out))
+    check_available(cfg.spec)
     task = resolve_task(cfg)
     trials = plan_trials(cfg)
     if not trials:

@@ -28,6 +28,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Mapping
+from contextlib import ExitStack
 from typing import Any
 
 import msgpack
@@ -79,9 +80,10 @@ class WebsocketPolicy:
 
     def __init__(self, uri: str, connect_timeout: float = 30.0) -> None:
         self.uri = uri if uri.startswith(("ws://", "wss://")) else f"ws://{uri}"
+        self._stack = ExitStack()  # closes the connection (websockets wants connect() entered)
         try:
-            self._ws: ClientConnection = connect(
-                self.uri, compression=None, max_size=None, open_timeout=connect_timeout
+            self._ws: ClientConnection = self._stack.enter_context(
+                connect(self.uri, compression=None, max_size=None, open_timeout=connect_timeout)
             )
             self.metadata = unpack(self._recv(connect_timeout))
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
@@ -111,7 +113,7 @@ class WebsocketPolicy:
         return answer
 
     def close(self) -> None:
-        self._ws.close()
+        self._stack.close()
 
 
 def _health(connection: ServerConnection, request: Request) -> Response | None:
