@@ -175,6 +175,9 @@ def negatives_cmd(
     typer.echo(summary.line())
 
 
+FORMAT_HELP = "openpi (LeRobot v2.1, openpi's DROID names) or lerobot (LeRobot v3.0, its DROID names, mp4)."
+
+
 @app.command("generate")
 def generate_cmd(
     task: str = typer.Option(..., "--task", help="Task: plate, tray or sort."),
@@ -184,7 +187,7 @@ def generate_cmd(
     n: int = typer.Option(20, "--n", min=1, help="Successful demonstrations to write."),
     seed: int = typer.Option(0, "--seed", min=0, help="First generation seed."),
     out: str = typer.Option(..., "--out", help="Dataset root (DIR/meta/info.json)."),
-    fmt: str = typer.Option("v21", "--format", help="LeRobot layout: v21 (openpi) or v30."),
+    fmt: str = typer.Option("openpi", "--format", help=FORMAT_HELP),
     model: str | None = typer.Option(
         None, "--model", help="ReferenceModel bundle (needed by the alignment modes; raw: record only)."
     ),
@@ -204,8 +207,13 @@ def generate_cmd(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
     from rich.table import Table
 
+    from datafarm.export.formats import openpi_camera_warning
     from datafarm.pipeline.generate import generate
+    from datafarm.sim.recorder import IMAGE_FEATURES
 
+    warning = openpi_camera_warning(fmt, () if no_images else tuple(IMAGE_FEATURES.values()), out)
+    if warning:
+        typer.echo(warning, err=True)
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     bar = Progress(*columns)
     job = bar.add_task(f"{task} ({mode}): successes", total=n)
@@ -447,6 +455,47 @@ def demo_cmd(
     typer.echo(f"report:           {result.report / 'report.md'} (numbers in metrics.json)")
     ran = ", ".join(f"{k} {v:.0f} s" for k, v in result.seconds.items()) or "nothing (all up to date)"
     typer.echo(f"ran: {ran}")
+
+
+@app.command("convert")
+def convert_cmd(
+    src: str = typer.Argument(..., help="A dataset datafarm wrote."),
+    fmt: str = typer.Option(..., "--format", help=FORMAT_HELP),
+    out: str = typer.Option(..., "--out", help="The new dataset's root."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a dataset datafarm wrote at --out."),
+) -> None:
+    """Rewrite a dataset in another --format without re-simulating (all or nothing at --out)."""
+    from datafarm.export.convert import convert
+
+    with _interruptible(f"{out}: converting"):
+        summary = convert(src, fmt, out, overwrite=overwrite)
+    if summary.warning:
+        typer.echo(summary.warning, err=True)
+    typer.echo(summary.line())
+
+
+@app.command("export-openpi")
+def export_openpi_cmd(
+    dataset: str = typer.Argument(
+        ..., help="A dataset in the openpi format (datafarm generate --format openpi)."
+    ),
+    repo_id: str = typer.Option(
+        ..., "--repo-id", help="The name openpi will read it by, e.g. me/plate_datafarm."
+    ),
+    copy: bool = typer.Option(False, "--copy", help="Copy the dataset instead of linking it."),
+) -> None:
+    """Place a dataset under $HF_LEROBOT_HOME/REPO_ID for openpi; print its config and norm-stats command."""
+    from datafarm.export.openpi import export_openpi
+
+    placed = export_openpi(dataset, repo_id, copy=copy)
+    if placed.warning:
+        typer.echo(placed.warning, err=True)
+    typer.echo(f"{placed.how}: {placed.target}")
+    typer.echo("add to openpi's src/openpi/training/config.py (_CONFIGS):")
+    typer.echo("\n".join(placed.config_lines))
+    typer.echo(
+        f"then, in openpi (optional: the config reuses DROID's statistics): {placed.norm_stats_command}"
+    )
 
 
 def run() -> None:
