@@ -51,7 +51,7 @@ def _files(root: Path) -> dict[str, bytes]:
     }
 
 
-@pytest.mark.parametrize("fmt", ["v21", "v30"])
+@pytest.mark.parametrize("fmt", ["v21", "v30", "openpi", "lerobot"])
 def test_background_encoding_writes_the_same_bytes(tmp_path: Path, monkeypatch, fmt: str) -> None:
     monkeypatch.setattr(gen, "attempt", _fake_attempt())
     threads: list[str] = []
