@@ -49,6 +49,7 @@ from datafarm.errors import ConfigError, InputError
 from datafarm.planning.feasibility import AttachedObject
 from datafarm.planning.geometry import Primitives
 from datafarm.planning.trajopt import ExtraCost, TrajOptConfig, TrajOptResult, plan_motion
+from datafarm.rates import F_HZ
 from datafarm.reference.latent import TrajectoryCost
 from datafarm.trajectory.features import feature_operator
 from datafarm.trajectory.resample import resample_uniform
@@ -119,7 +120,7 @@ class AffinePreprocess:
 
 
 def preprocessing_operator(
-    t: Tensor, channel_mean: Tensor, channel_std: Tensor, fs: float = 15.0
+    t: Tensor, channel_mean: Tensor, channel_std: Tensor, fs: float = F_HZ
 ) -> AffinePreprocess:
     """The affine preprocessing of waypoints at times t (n,) (seconds, increasing), with the
     channel statistics mean, std (28,): see `AffinePreprocess`."""

@@ -92,9 +92,9 @@ from torch import Tensor, nn
 from datafarm.errors import ConfigError, InputError, PlanningError
 from datafarm.planning.feasibility import derivative_grid
 from datafarm.planning.timing import TimedTrajectory
+from datafarm.rates import F_HZ
 from datafarm.robot.limits import LIMITS, JointLimits
 
-F_HZ = 15.0
 SCHEDULES = ("paper", "halving")
 DEFAULT_V_GRIP = 0.07  # rad/s, the paper's mean joint speed next to gripper events in DROID
 TIME_TOL = 1e-9  # s; a duration within this of k / F or k dt counts as exactly on the grid

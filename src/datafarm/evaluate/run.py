@@ -46,7 +46,7 @@ from datafarm.evaluate.policies import (
 from datafarm.evaluate.stats import wilson_interval
 from datafarm.jsonutil import check_output_dir, write_json_atomic
 from datafarm.pipeline.replay import dataset_task, episode_starts
-from datafarm.sim.droid import F_HZ
+from datafarm.rates import F_HZ
 from datafarm.tasks.rubric import SUBGOALS
 from datafarm.tasks.scenes import TASKS, evaluation_seeds
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from datafarm.errors import InputError, OutputError
-from datafarm.sim.droid import F_HZ
+from datafarm.rates import F_HZ
 
 
 def write_mp4(frames: np.ndarray, path: Path, fps: float = F_HZ) -> Path:

@@ -46,6 +46,7 @@ from datafarm.errors import ConfigError, InputError
 from datafarm.planning.endpoints import CostFn, EndpointChoice, EndpointRefiner, raw_choice
 from datafarm.planning.tamp import PlannerConfig, Retimer, TaskPlan, join_segments, stroke_groups
 from datafarm.planning.trajopt import ExtraCost
+from datafarm.rates import F_HZ
 from datafarm.reference.bundle import ReferenceModel
 from datafarm.sim.execute import ArmSegment
 
@@ -57,7 +58,6 @@ COMPONENTS: dict[str, frozenset[str]] = {
     "no-timing": frozenset({"endpoint", "path"}),
     "datafarm": frozenset({"endpoint", "path", "timing"}),
 }
-F_HZ = 15.0
 
 
 def check_mode(mode: str, has_model: bool) -> None:

@@ -54,6 +54,7 @@ from torch import Tensor, nn
 from torch.autograd.function import once_differentiable
 
 from datafarm.errors import ConfigError, InputError
+from datafarm.rates import F_HZ
 from datafarm.trajectory.features import joint_features
 
 N_CHANNELS = 28
@@ -408,7 +409,7 @@ class TrajectoryEncoder(nn.Module):
         return out
 
 
-def encoder_input(q15: Tensor, mask: Tensor | None, mean: Tensor, std: Tensor, fs: float = 15.0) -> Tensor:
+def encoder_input(q15: Tensor, mask: Tensor | None, mean: Tensor, std: Tensor, fs: float = F_HZ) -> Tensor:
     """The encoder's input for configurations already on the F grid.
 
     q15: (B, N, 7) resampled configurations; mask: (B, N) bool prefix mask (None = all valid);

@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datafarm.errors import DataError, InputError
+from datafarm.rates import F_HZ
 from datafarm.robot.limits import LIMITS, NUM_ARM_JOINTS, JointLimits
 
 log = logging.getLogger(__name__)
 
-F_HZ = 15.0
 MIN_DURATION_S = 2.0
 # Relative tolerance on the median frame spacing against 1 / fps.
 FPS_REL_TOL = 0.05

@@ -46,8 +46,9 @@ from rich.table import Table
 
 from datafarm import __version__
 from datafarm.errors import ConfigError, DataError, InputError
+from datafarm.rates import F_HZ
 from datafarm.reference.bundle import ReferenceModel, check_bundle_out, configs_to_dict
-from datafarm.reference.episode import F_HZ, Episode, resample
+from datafarm.reference.episode import Episode, resample
 from datafarm.reference.gmm import (
     MOVING_SPEED_THRESHOLD,
     GaussianMixtureModel,

@@ -41,6 +41,7 @@ import numpy as np
 import torch
 
 from datafarm.errors import ConfigError, DataError, InputError
+from datafarm.rates import F_HZ
 from datafarm.robot.limits import NUM_ARM_JOINTS
 
 # Default joint-speed threshold (rad/s) for "the arm is moving": the paper's frac_moving descriptor
@@ -466,7 +467,7 @@ def _lloyd(x: torch.Tensor, centers: torch.Tensor, n_iter: int) -> torch.Tensor:
 # ----------------------------------------------------------------------------- moving frames
 
 
-def joint_speed(q: np.ndarray, fs: float = 15.0) -> np.ndarray:
+def joint_speed(q: np.ndarray, fs: float = F_HZ) -> np.ndarray:
     """Joint speed v(t) = ||dq/dt||_2, q: (T, 7) sampled at fs Hz -> (T,) rad/s.
 
     Central differences at spacing 1/fs inside; one-sided differences at the two ends.
@@ -477,7 +478,7 @@ def joint_speed(q: np.ndarray, fs: float = 15.0) -> np.ndarray:
     return np.linalg.norm(np.gradient(q, 1.0 / fs, axis=0), axis=1)
 
 
-def moving_frames(q: np.ndarray, fs: float = 15.0, threshold: float = MOVING_SPEED_THRESHOLD) -> np.ndarray:
+def moving_frames(q: np.ndarray, fs: float = F_HZ, threshold: float = MOVING_SPEED_THRESHOLD) -> np.ndarray:
     """Mask (T,) of the frames of q: (T, 7) in which the arm moves: joint speed > threshold (rad/s).
 
     The default 0.02 rad/s is the paper's frac_moving threshold on v(t) = ||dq/dt||_2.
@@ -488,7 +489,7 @@ def moving_frames(q: np.ndarray, fs: float = 15.0, threshold: float = MOVING_SPE
 
 
 def gather_moving_frames(
-    episodes: Iterable[np.ndarray], fs: float = 15.0, threshold: float = MOVING_SPEED_THRESHOLD
+    episodes: Iterable[np.ndarray], fs: float = F_HZ, threshold: float = MOVING_SPEED_THRESHOLD
 ) -> np.ndarray:
     """Stack the moving frames of several episodes, each q: (T_i, 7), into (M, 7) float64."""
     chunks: list[np.ndarray] = []

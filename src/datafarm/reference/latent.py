@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from datafarm.errors import ConfigError, InputError
+from datafarm.rates import F_HZ
 from datafarm.reference.encoder import TrajectoryEncoder, encoder_input
 from datafarm.reference.train_encoder import (
     CropSpec,
@@ -36,8 +37,6 @@ from datafarm.reference.train_encoder import (
 )
 from datafarm.trajectory.features import ChannelStats
 from datafarm.trajectory.resample import resample_uniform
-
-F_HZ = 15.0
 
 
 @dataclass(frozen=True)

@@ -30,7 +30,8 @@ from typing import Any
 import numpy as np
 
 from datafarm.errors import ConfigError, InputError
-from datafarm.reference.episode import F_HZ, Episode, resample
+from datafarm.rates import F_HZ
+from datafarm.reference.episode import Episode, resample
 from datafarm.reference.synthetic import droid_actions
 
 SOURCE_PREFIX = "negatives"

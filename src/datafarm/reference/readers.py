@@ -41,8 +41,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from datafarm.errors import DataError
+from datafarm.rates import F_HZ
 from datafarm.reference.episode import (
-    F_HZ,
     MIN_DURATION_S,
     Episode,
     ReadReport,
@@ -63,7 +63,7 @@ V30_TASKS_PATH = "meta/tasks.parquet"
 # LeRobot v2.0 has the v2.1 file layout (v2.1 only added per-episode statistics).
 _V2_VERSIONS = ("v2.0", "v2.1")
 _V3_VERSIONS = ("v3.0",)
-RLDS_FPS = 15.0  # DROID RLDS steps are recorded at 15 Hz and carry no timestamps
+RLDS_FPS = F_HZ  # DROID RLDS steps are recorded at 15 Hz and carry no timestamps
 
 
 @dataclass(frozen=True)

@@ -44,6 +44,7 @@ from scipy.spatial.transform import Rotation
 from torch import Tensor
 
 from datafarm.errors import ConfigError
+from datafarm.rates import F_HZ
 from datafarm.reference.episode import Episode
 from datafarm.reference.operator import (
     OperatorConfig,
@@ -77,7 +78,7 @@ class SynthConfig:
     simulated people the episodes are drawn from. batch_size: episodes rolled out in lockstep.
     """
 
-    fps: float = 15.0
+    fps: float = F_HZ
     substeps: int = 2
     damping: float = 0.03
     null_gain: float = 0.5
@@ -88,7 +89,7 @@ class SynthConfig:
     operator: OperatorConfig = field(default_factory=OperatorConfig)
 
     def __post_init__(self) -> None:
-        if self.fps != 15.0:
+        if self.fps != F_HZ:
             raise ConfigError(f"SynthConfig.fps: DROID is recorded at 15 Hz, got {self.fps}")
         if self.substeps < 1 or self.batch_size < 1 or self.n_operators < 1:
             raise ConfigError("SynthConfig: substeps, batch_size and n_operators must be >= 1")

@@ -62,6 +62,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from torch import Tensor
 
 from datafarm.errors import ConfigError, InputError
+from datafarm.rates import F_HZ
 from datafarm.reference.discriminant import (
     add_reference_residual,
     fisher_ratio,
@@ -77,7 +78,6 @@ from datafarm.trajectory.descriptors import (
 )
 from datafarm.trajectory.features import ChannelStats, joint_features_np
 
-F_HZ = 15.0
 # Descriptors are computed in chunks of this many windows (bounds the padded (K, T, 7) array).
 DESCRIPTOR_CHUNK = 1024
 

@@ -31,12 +31,12 @@ import torch
 from scipy.stats import gaussian_kde, mannwhitneyu
 
 from datafarm.errors import InputError
+from datafarm.rates import F_HZ
 from datafarm.reference.fit import gripper_events
 from datafarm.reference.gmm import joint_speed
 from datafarm.reference.latent import TrajectoryCost
 from datafarm.reference.train_encoder import gather_windows, prefix_mask
 
-F_HZ = 15.0
 Scale = Literal["linear", "log", "symlog"]
 PROFILE_POINTS = 50  # samples of a stroke's speed profile over normalised time [0, 1]
 

@@ -42,10 +42,10 @@ from typing import Protocol
 import numpy as np
 
 from datafarm.errors import InputError
+from datafarm.rates import F_HZ
 from datafarm.sim.control import Controller, ImpedanceGains
 from datafarm.sim.station import Station
 
-F_HZ = 15.0  # DROID's control and recording rate
 MAX_JOINT_DELTA = 0.2  # rad per control period for a joint-velocity action of 1 (robot_ik_solver.py)
 GRIPPER_THRESHOLD = 0.5  # openpi's DROID client binarises the gripper action here
 ACTION_DIM = 8

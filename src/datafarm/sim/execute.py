@@ -73,9 +73,10 @@ import numpy as np
 from scipy.interpolate import CubicHermiteSpline
 
 from datafarm.errors import ConfigError, InputError
+from datafarm.rates import F_HZ
 from datafarm.robot.limits import LIMITS
 from datafarm.sim.control import ImpedanceGains, gripper_speed, min_jerk
-from datafarm.sim.droid import F_HZ, DroidRobot, frame_step, joint_delta_to_velocity, run_frames
+from datafarm.sim.droid import DroidRobot, frame_step, joint_delta_to_velocity, run_frames
 from datafarm.sim.recorder import (
     ARM,
     FLOOR,

@@ -32,10 +32,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from datafarm.errors import ConfigError, InputError
+from datafarm.rates import F_HZ
 from datafarm.reference.episode import Episode
 from datafarm.robot.model import BASE_BODY, TABLE_GEOM
 from datafarm.sim.control import gripper_position
-from datafarm.sim.droid import ACTION_DIM, F_HZ, joint_velocity_to_delta
+from datafarm.sim.droid import ACTION_DIM, joint_velocity_to_delta
 from datafarm.sim.render import CameraRenderer
 from datafarm.sim.station import CAMERAS, EXTERIOR_1, EXTERIOR_2, WRIST, Station
 from datafarm.tasks.rubric import RolloutTrace

@@ -72,7 +72,7 @@ import numpy as np
 from scipy.signal import find_peaks
 
 from datafarm.errors import InputError
-from datafarm.trajectory.features import F_HZ
+from datafarm.rates import F_HZ
 
 NUM_JOINTS = 7
 MIN_FRAMES = 3

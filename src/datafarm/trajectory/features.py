@@ -20,8 +20,8 @@ import torch
 from torch import Tensor
 
 from datafarm.errors import InputError
+from datafarm.rates import F_HZ
 
-F_HZ = 15.0
 NUM_CHANNELS = 28
 STD_FLOOR = 1e-6
 

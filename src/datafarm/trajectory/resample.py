@@ -21,8 +21,8 @@ import torch
 from torch import Tensor
 
 from datafarm.errors import InputError
+from datafarm.rates import F_HZ
 
-F_HZ = 15.0
 # Tolerance (in samples) so that a duration of exactly k / F yields k + 1 samples despite rounding.
 COUNT_TOL = 1e-9
 
