@@ -32,16 +32,15 @@ from datafarm.robot import HOME, ik
 from datafarm.sim.droid import DroidRobot
 from datafarm.sim.execute import (
     ExecutionResult,
-    GripperStep,
-    TimedPlan,
     execute,
     min_jerk_segment,
 )
-from datafarm.sim.objects import PlushToy, get_kind
 from datafarm.sim.recorder import RecorderConfig
 from datafarm.sim.station import PAD_LENGTH, Station, pad_tip_depth
 from datafarm.sim.tracking import lead_target, period_response
+from datafarm.tasks.objects import PlushToy, get_kind
 from datafarm.tasks.scenes import sample_scene
+from datafarm.trajectory.plan import GripperStep, TimedPlan
 
 TOY = "pink_plush"
 

@@ -40,7 +40,7 @@ from datafarm.reference.gmm import GaussianMixtureModel, GMMConfig, fit_gmm
 from datafarm.robot import HOME, fk
 from datafarm.robot.limits import LIMITS
 from datafarm.robot.spheres import robot_spheres
-from datafarm.sim.objects import CATALOG
+from datafarm.tasks.objects import CATALOG
 from tests.planning.test_endpoints import _grasp_poses
 
 HOME_T = torch.tensor(np.array(HOME), dtype=torch.float64)

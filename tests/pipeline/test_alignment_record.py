@@ -12,7 +12,7 @@ from datafarm.jsonutil import json_safe
 from datafarm.pipeline.alignment import COMPONENTS, MODES, boundary_speeds, check_mode, planner_hooks
 from datafarm.planning.tamp import PlannerConfig, blend_corners, join_segments, stroke_groups
 from datafarm.robot import HOME
-from datafarm.sim.execute import ArmSegment, GripperStep
+from datafarm.trajectory.plan import ArmSegment, GripperStep
 
 
 def test_each_ablation_removes_exactly_one_component() -> None:

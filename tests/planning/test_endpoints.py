@@ -20,7 +20,7 @@ from datafarm.planning.endpoints import (
 from datafarm.planning.grasps import GraspConfig, object_grasps, world_tcp_poses
 from datafarm.planning.symbolic import pose_matrix
 from datafarm.robot import HOME, fk
-from datafarm.sim.objects import CATALOG
+from datafarm.tasks.objects import CATALOG
 
 HOME_T = torch.tensor(np.array(HOME), dtype=torch.float64)
 

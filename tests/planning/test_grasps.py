@@ -23,7 +23,7 @@ from datafarm.planning.grasps import (
 from datafarm.planning.symbolic import pose_matrix
 from datafarm.robot.kinematics import chain_arrays
 from datafarm.robot.spheres import finger_sweep, robot_spheres
-from datafarm.sim.objects import CATALOG
+from datafarm.tasks.objects import CATALOG
 
 MOVABLE = ("blue_elephant", "brown_plush", "pink_plush", "banana")
 DOWN = torch.tensor([0.0, 0.0, -1.0], dtype=torch.float64)

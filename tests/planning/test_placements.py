@@ -19,7 +19,7 @@ from datafarm.planning.placements import (
     joint_placements,
 )
 from datafarm.planning.symbolic import Problem, plan_skeletons, problem_from_scene
-from datafarm.sim.objects import CATALOG
+from datafarm.tasks.objects import CATALOG
 from datafarm.tasks.scenes import WorkspaceConfig, sample_scene
 
 FAST = PlacementConfig(num_particles=128)

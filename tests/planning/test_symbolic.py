@@ -18,7 +18,7 @@ from datafarm.planning.symbolic import (
     problem_from_scene,
     validate_skeleton,
 )
-from datafarm.sim.objects import get_kind
+from datafarm.tasks.objects import get_kind
 from datafarm.tasks.scenes import sample_scene
 
 TOYS_PLATE = ("blue_elephant", "brown_plush", "pink_plush")

@@ -29,9 +29,9 @@ from datafarm.planning.timing import TimingConfig, time_scale
 from datafarm.robot.kinematics import fk
 from datafarm.robot.limits import HOME, LIMITS
 from datafarm.robot.spheres import robot_spheres
-from datafarm.sim.execute import ArmSegment, GripperStep
-from datafarm.sim.objects import get_kind
+from datafarm.tasks.objects import get_kind
 from datafarm.tasks.scenes import sample_scene
+from datafarm.trajectory.plan import ArmSegment, GripperStep
 
 
 def test_config_rejects_bad_values() -> None:

@@ -28,7 +28,7 @@ from datafarm.reference.readers import read_episodes
 from datafarm.reference.synthetic import SynthConfig, build_corpus, droid_actions
 from datafarm.reference.train_encoder import CropSpec, EncoderTrainConfig, sample_segments
 from datafarm.robot.limits import LIMITS
-from datafarm.sim.execute import ArmSegment, GripperStep
+from datafarm.trajectory.plan import ArmSegment, GripperStep
 
 SEED = 1
 Q0 = np.array([0.0, -0.6, 0.0, -2.2, 0.0, 1.6, 0.8])

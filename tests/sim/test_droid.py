@@ -20,10 +20,11 @@ from datafarm.sim.droid import (
     policy_action,
     run_frames,
 )
-from datafarm.sim.execute import ExecutionConfig, TimedPlan, execute, min_jerk_segment
+from datafarm.sim.execute import ExecutionConfig, execute, min_jerk_segment
 from datafarm.sim.recorder import Recorder, RecorderConfig
 from datafarm.sim.station import Station
 from datafarm.sim.tracking import lead_target, period_response
+from datafarm.trajectory.plan import TimedPlan
 
 NO_IMAGES = RecorderConfig(images=False)
 PERIOD_STEPS = 34  # physics steps of a 15 Hz period starting at frame 0 (33 or 34 at 2 ms)

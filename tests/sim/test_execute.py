@@ -15,19 +15,17 @@ from datafarm.errors import InputError
 from datafarm.export.lerobot import IMAGE_KEYS, DatasetSpec, LeRobotWriter
 from datafarm.robot import HOME, fk, ik
 from datafarm.sim.execute import (
-    ArmSegment,
     ExecutionConfig,
-    GripperStep,
-    TimedPlan,
     execute,
     min_jerk_segment,
     plan_reference,
 )
-from datafarm.sim.objects import PlushToy, get_kind
 from datafarm.sim.recorder import RecorderConfig
-from datafarm.sim.station import PAD_LENGTH, ObjectPlacement, Station, pad_tip_depth
+from datafarm.sim.station import PAD_LENGTH, Station, pad_tip_depth
+from datafarm.tasks.objects import ObjectPlacement, PlushToy, get_kind
 from datafarm.tasks.rubric import score
 from datafarm.tasks.scenes import sample_scene
+from datafarm.trajectory.plan import ArmSegment, GripperStep, TimedPlan
 
 NO_IMAGES = RecorderConfig(images=False)
 Q_NEAR = HOME + np.array([0.25, 0.15, -0.2, 0.25, 0.2, -0.15, 0.4])

@@ -20,8 +20,16 @@ from datafarm.planning.tamp import PlannerConfig
 from datafarm.robot import HOME, ik
 from datafarm.sim.control import Controller, gripper_position
 from datafarm.sim.execute import ExecutionConfig
-from datafarm.sim.objects import CATALOG, Banana, ObjectKind, PlushToy, RoundContainer, Tray
-from datafarm.sim.station import PAD_LENGTH, ObjectPlacement, Station, pad_tip_depth
+from datafarm.sim.station import PAD_LENGTH, Station, pad_tip_depth
+from datafarm.tasks.objects import (
+    CATALOG,
+    Banana,
+    ObjectKind,
+    ObjectPlacement,
+    PlushToy,
+    RoundContainer,
+    Tray,
+)
 
 LIFT = 0.10
 TIP_MARGIN = 0.003  # pad tips stay this far above the table or a container's floor

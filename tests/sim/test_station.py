@@ -17,16 +17,15 @@ from datafarm.sim.control import (
     impedance_torque,
     joint_gains,
 )
-from datafarm.sim.objects import CATALOG, get_kind
 from datafarm.sim.render import CameraRenderer, save_png, station_views, tile
 from datafarm.sim.station import (
     CAMERAS,
-    ObjectPlacement,
     Station,
     build_station,
     max_finger_opening,
     pad_tip_depth,
 )
+from datafarm.tasks.objects import CATALOG, ObjectPlacement, get_kind
 from datafarm.tasks.scenes import TASKS, sample_scene
 
 

@@ -19,9 +19,9 @@ import pytest
 from datafarm.errors import InputError
 from datafarm.robot import HOME
 from datafarm.sim.control import Controller
-from datafarm.sim.objects import get_kind
 from datafarm.sim.recorder import Recorder, RecorderConfig
-from datafarm.sim.station import ObjectPlacement, Station
+from datafarm.sim.station import Station
+from datafarm.tasks.objects import ObjectPlacement, get_kind
 from datafarm.tasks.rubric import SUBGOALS, RolloutTrace, RubricConfig, resting_in, score
 from datafarm.tasks.scenes import TASK_OBJECTS
 

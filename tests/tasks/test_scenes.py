@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from datafarm.errors import InputError
-from datafarm.sim.objects import get_kind
+from datafarm.tasks.objects import get_kind
 from datafarm.tasks.scenes import (
     EVAL_SEED_START,
     INSTRUCTIONS,

@@ -48,7 +48,7 @@ from datafarm.planning.tamp import PlannerConfig, Retimer, TaskPlan, join_segmen
 from datafarm.planning.trajopt import ExtraCost
 from datafarm.rates import F_HZ
 from datafarm.reference.bundle import ReferenceModel
-from datafarm.sim.execute import ArmSegment
+from datafarm.trajectory.plan import ArmSegment
 
 MODES = ("raw", "no-joint", "no-style", "no-timing", "datafarm")
 COMPONENTS: dict[str, frozenset[str]] = {

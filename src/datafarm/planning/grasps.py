@@ -39,7 +39,7 @@ from datafarm.planning.geometry import Primitives, make_primitives, point_distan
 from datafarm.robot.kinematics import chain_arrays
 from datafarm.robot.model import GRIPPER_BODY
 from datafarm.robot.spheres import FingerSweep, RobotSpheres, finger_sweep
-from datafarm.sim.objects import Banana, ObjectKind, PlushToy, Primitive
+from datafarm.tasks.objects import Banana, ObjectKind, PlushToy, Primitive
 
 GRIPPER_MAX_WIDTH = 0.085  # Robotiq 2F-85 stroke, m
 

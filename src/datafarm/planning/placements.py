@@ -36,7 +36,7 @@ from torch import Tensor
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.planning.symbolic import TABLE, Action, Problem, Skeleton, is_container, place_actions
-from datafarm.sim.objects import ObjectKind, RoundContainer, Tray
+from datafarm.tasks.objects import ObjectKind, RoundContainer, Tray
 from datafarm.tasks.scenes import WorkspaceConfig
 
 _PAD = 0.001  # the optimiser aims 1 mm inside every constraint

@@ -42,7 +42,7 @@ from typing import Literal
 import numpy as np
 
 from datafarm.errors import ConfigError, InputError
-from datafarm.sim.objects import Banana, ObjectKind, PlushToy, RoundContainer, Tray, get_kind
+from datafarm.tasks.objects import Banana, ObjectKind, PlushToy, RoundContainer, Tray, get_kind
 from datafarm.tasks.scenes import TASKS, SceneSpec
 
 TABLE = "table"

@@ -1,7 +1,7 @@
 """The TAMP orchestrator: scene -> skeletons -> placements -> grasps and endpoints -> motions -> timed plan.
 
 `plan_task(scene, config)` runs the raw TAMP baseline (TiPToP / cuTAMP style) end to end and
-returns a `TaskPlan` holding a `datafarm.sim.execute.TimedPlan`, or a `PlanFailure` naming why no
+returns a `TaskPlan` holding a `datafarm.trajectory.plan.TimedPlan`, or a `PlanFailure` naming why no
 plan was found. For each skeleton of the symbolic layer, shortest first:
 
 1. joint placements for every place action (`placements.joint_placements`), best first (with
@@ -123,8 +123,8 @@ from datafarm.planning.trajopt import (
 from datafarm.robot.kinematics import fk, jacobian
 from datafarm.robot.limits import HOME, LIMITS, JointLimits
 from datafarm.robot.spheres import RobotSpheres, robot_spheres
-from datafarm.sim.execute import ArmSegment, GripperStep, Step, TimedPlan
 from datafarm.tasks.scenes import SceneSpec
+from datafarm.trajectory.plan import ArmSegment, GripperStep, Step, TimedPlan
 
 FAILURE_REASONS = ("no skeleton", "no placement", "no IK", "motion failure")
 STAGES = ("skeleton", "placement", "grasp_ik", "motion", "timing_check", "retime")

@@ -33,6 +33,7 @@ from datafarm.errors import ConfigError, InputError
 from datafarm.rates import F_HZ
 from datafarm.reference.episode import Episode, resample
 from datafarm.reference.synthetic import droid_actions
+from datafarm.trajectory.plan import ArmSegment, GripperStep
 
 SOURCE_PREFIX = "negatives"
 DESCRIPTION = "raw-planner trajectories (planned, not executed), the negatives of `datafarm fit --negatives`"
@@ -47,8 +48,6 @@ def plan_timeline(steps: Sequence[Any]) -> tuple[np.ndarray, np.ndarray, np.ndar
     dropped); a gripper step adds one knot ``settle`` s later with the arm still and the gripper
     at its commanded position. t is strictly increasing from 0.
     """
-    from datafarm.sim.execute import ArmSegment, GripperStep
-
     ts: list[np.ndarray] = []
     qs: list[np.ndarray] = []
     gs: list[np.ndarray] = []

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 
 import mujoco
 import numpy as np
@@ -32,15 +31,15 @@ from datafarm.robot.kinematics import chain_arrays
 from datafarm.robot.limits import HOME
 from datafarm.robot.model import (
     GRIPPER_BODY,
-    TABLE_TOP_Z,
     TCP_SITE,
     arm_dof_indices,
     arm_qpos_indices,
     robot_spec,
 )
 from datafarm.robot.spheres import finger_sweep
-from datafarm.sim.objects import Quat, Vec3, add_object, get_kind
+from datafarm.sim.objects import add_object
 from datafarm.sim.visual_meshes import use_simplified_meshes
+from datafarm.tasks.objects import ObjectPlacement, Vec3, get_kind
 
 EXTERIOR_1 = "exterior_1_left"
 EXTERIOR_2 = "exterior_2_left"
@@ -81,37 +80,6 @@ def pad_tip_depth(opening: float) -> float:
         raise InputError(f"finger opening must be in [0, {sweep.opening[0]:.4f}] m, got {opening}")
     depth = sweep.tip_depth(chain_arrays().T_gripper_tcp)  # (P,), open first
     return float(np.interp(opening, sweep.opening[::-1], depth[::-1]))
-
-
-@dataclass(frozen=True)
-class ObjectPlacement:
-    """One task object in a scene: its catalog `kind`, instance `name` and world pose.
-
-    pos: (3,) metres of the object frame (footprint centre on its support plane);
-    quat: (4,) w-x-y-z. `name` defaults to the kind's name.
-    """
-
-    kind: str
-    pos: Vec3
-    quat: Quat = (1.0, 0.0, 0.0, 0.0)
-    name: str = field(default="")
-
-    def __post_init__(self) -> None:
-        get_kind(self.kind)  # raises InputError on an unknown kind
-        if not self.name:
-            object.__setattr__(self, "name", self.kind)
-        if len(self.pos) != 3 or len(self.quat) != 4 or not np.all(np.isfinite([*self.pos, *self.quat])):
-            raise InputError(
-                f"object {self.name!r}: pos must be 3 finite numbers and quat 4, got {self.pos}, {self.quat}"
-            )
-        if abs(float(np.linalg.norm(self.quat)) - 1.0) > 1e-6:
-            raise InputError(f"object {self.name!r}: quat {self.quat} is not unit length")
-
-    @staticmethod
-    def on_table(kind: str, x: float, y: float, yaw: float = 0.0, name: str = "") -> ObjectPlacement:
-        """`kind` resting on the table top at (x, y) with heading `yaw` (rad)."""
-        quat = (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
-        return ObjectPlacement(kind, (x, y, TABLE_TOP_Z), quat, name)
 
 
 def look_at_quat(pos: np.ndarray, target: np.ndarray, up: np.ndarray | None = None) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The three target tasks (plate, tray, sort): instructions and seeded initial scenes."""
+"""The three target tasks (plate, tray, sort): their objects, instructions and seeded initial scenes."""
 
 from datafarm.tasks.scenes import (
     EVAL_SEED_START,

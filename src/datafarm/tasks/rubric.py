@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datafarm.errors import ConfigError, InputError
-from datafarm.sim.objects import Banana, PlushToy, RoundContainer, Tray, get_kind
+from datafarm.tasks.objects import Banana, PlushToy, RoundContainer, Tray, get_kind
 
 # The objects of each task by role (instance names are the catalog kinds, see tasks.scenes).
 BLUE_TOY, BROWN_TOY, PINK_TOY, BANANA = "blue_elephant", "brown_plush", "pink_plush", "banana"

@@ -25,8 +25,7 @@ import numpy as np
 
 from datafarm.errors import DatafarmError, InputError
 from datafarm.robot.model import TABLE_TOP_Z
-from datafarm.sim.objects import ObjectKind, RoundContainer, Tray, get_kind
-from datafarm.sim.station import ObjectPlacement
+from datafarm.tasks.objects import ObjectKind, ObjectPlacement, RoundContainer, Tray, get_kind
 
 TASKS: tuple[str, ...] = ("plate", "tray", "sort")
 INSTRUCTIONS: dict[str, str] = {
