@@ -41,8 +41,9 @@ from torch import Tensor
 from datafarm.align.path import PathConfig, optimize_path, path_cost
 from datafarm.planning.feasibility import check_trajectory
 from datafarm.planning.geometry import Primitives, make_primitives, table_halfspace
+from datafarm.planning.motion import plan_motion
 from datafarm.planning.timing import TimingConfig, time_scale
-from datafarm.planning.trajopt import TrajOptConfig, TrajOptResult, plan_motion, quintic
+from datafarm.planning.trajopt import TrajOptConfig, TrajOptResult, quintic
 from datafarm.robot import HOME, fk, ik
 from datafarm.robot.spheres import robot_spheres
 

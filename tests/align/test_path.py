@@ -24,7 +24,8 @@ from datafarm.align.path import (
 )
 from datafarm.errors import ConfigError, InputError
 from datafarm.planning.geometry import Primitives, make_primitives, table_halfspace
-from datafarm.planning.trajopt import TrajOptConfig, optimize_trajectory, plan_motion
+from datafarm.planning.motion import plan_motion
+from datafarm.planning.trajopt import TrajOptConfig, optimize_trajectory
 from datafarm.reference.encoder import encoder_input
 from datafarm.reference.latent import TrajectoryCost
 from datafarm.robot import HOME, fk, ik

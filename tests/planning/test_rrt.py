@@ -10,6 +10,7 @@ import torch
 
 from datafarm.errors import ConfigError
 from datafarm.planning.geometry import make_primitives, table_halfspace
+from datafarm.planning.motion import plan_motion
 from datafarm.planning.rrt import (
     RRTConfig,
     edge_points,
@@ -18,7 +19,7 @@ from datafarm.planning.rrt import (
     rrt_connect,
     shortcut,
 )
-from datafarm.planning.trajopt import TrajOptConfig, optimize_trajectory, plan_motion
+from datafarm.planning.trajopt import TrajOptConfig, optimize_trajectory
 from datafarm.robot import HOME, fk, ik
 
 HOME_NP = np.asarray(HOME)

@@ -48,7 +48,9 @@ from torch import Tensor
 from datafarm.errors import ConfigError, InputError
 from datafarm.planning.feasibility import AttachedObject
 from datafarm.planning.geometry import Primitives
-from datafarm.planning.trajopt import ExtraCost, TrajOptConfig, TrajOptResult, plan_motion
+from datafarm.planning.motion import plan_motion
+from datafarm.planning.rrt import RRTConfig
+from datafarm.planning.trajopt import ExtraCost, TrajOptConfig, TrajOptResult
 from datafarm.rates import F_HZ
 from datafarm.reference.latent import TrajectoryCost
 from datafarm.trajectory.features import feature_operator
@@ -243,7 +245,7 @@ def optimize_path(
     attached: AttachedObject | None = None,
     trajopt: TrajOptConfig | None = None,
     config: PathConfig | None = None,
-    rrt_config: object | None = None,
+    rrt_config: RRTConfig | None = None,
 ) -> TrajOptResult:
     """Trajectory optimisation of the segment q_start (7,) -> q_goal (7,) among `prims` with
     lambda_path c_traj added (endpoints fixed, times fixed at k dt), seeded as the planner seeds.

@@ -1,6 +1,6 @@
 """Sampling-based fallback: RRT-Connect in joint space with batched sphere-model edge checks.
 
-Used by `trajopt.plan_motion` when no trajectory-optimisation seed comes out feasible. The path
+Used by `motion.plan_motion` when no trajectory-optimisation seed comes out feasible. The path
 is shortcut, resampled to enough waypoints and smoothed by `trajopt.optimize_trajectory` with the
 endpoints fixed.
 

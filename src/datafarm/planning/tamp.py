@@ -29,7 +29,7 @@ plan was found. For each skeleton of the symbolic layer, shortest first:
 4. the motion segments, in order: transit (-> pre-grasp), approach, close, lift, transit
    (-> pre-place), place, open, retreat, ..., and a final return to HOME. Each segment is the
    straight joint-space line with a rest-to-rest quintic when that passes the check, otherwise
-   trajectory optimisation (`trajopt.plan_motion`, straight-line and via-point seeds, with the
+   trajectory optimisation (`motion.plan_motion`, straight-line and via-point seeds, with the
    RRT-Connect fallback and the `extra_path_cost` term). Why the straight line first: it is the
    smoothness optimum for a collision-free segment, and for the short vertical moves it keeps
    the TCP on its approach line; optimising it would change nothing but cost seconds;
@@ -100,6 +100,7 @@ from datafarm.planning.grasps import (
     object_primitives,
     pregrasp_poses,
 )
+from datafarm.planning.motion import plan_motion
 from datafarm.planning.placements import PlacementConfig, joint_placements
 from datafarm.planning.rrt import RRTConfig
 from datafarm.planning.symbolic import (
@@ -117,7 +118,6 @@ from datafarm.planning.trajopt import (
     TrajOptConfig,
     TrajOptResult,
     optimize_trajectory,
-    plan_motion,
     quintic,
 )
 from datafarm.robot.kinematics import fk, jacobian
