@@ -6,6 +6,7 @@
 #  - offscreen rendering: MuJoCo renders with EGL (MUJOCO_GL=egl); the EGL/Mesa system
 #    libraries are installed with apt-get when missing and we are root.
 #  - robot meshes: gym-hil, without its GUI dependencies.
+#  - ray, for `datafarm generate --ray` (the `cluster` extra).
 set -euo pipefail
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
@@ -32,7 +33,7 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
   fi
 fi
 
-"${PIP[@]}" install -q -e ".[dev]"
+"${PIP[@]}" install -q -e ".[dev,cluster]"
 "${PIP[@]}" install -q --no-deps "gym-hil==0.1.14"
 touch "$VENV/.datafarm-installed"
 echo "setup: done ($VENV)"

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import re
 import sys
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -196,12 +197,19 @@ def generate_cmd(
     overwrite: bool = typer.Option(
         False, "--overwrite", help="Replace a dataset datafarm wrote at --out (never anything else)."
     ),
-    workers: int = typer.Option(1, "--workers", min=1, help="Processes running attempts side by side."),
+    workers: int | None = typer.Option(
+        None, "--workers", min=1, help="Processes running attempts (1); with --ray: Ray workers (1 per CPU)."
+    ),
+    ray: str | None = typer.Option(
+        None, "--ray", help="Ray cluster to run on: 'local' starts one here, 'auto' or HOST:PORT joins one."
+    ),
 ) -> None:
     """Generate demonstrations: scene -> TAMP plan -> MuJoCo execution -> rubric -> LeRobot dataset.
 
     An interrupted run is resumed by the same command: it keeps the episodes committed at --out
-    and goes on to --n (different settings are refused, naming them).
+    and goes on to --n (different settings are refused, naming them). The dataset is the same,
+    byte for byte, with one process, with --workers N and with --ray (the files that record wall
+    times, meta/generate_log.jsonl and meta/alignment.jsonl, excepted).
     """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn
@@ -211,29 +219,36 @@ def generate_cmd(
     from datafarm.pipeline.generate import generate
     from datafarm.sim.recorder import IMAGE_FEATURES
 
-    warning = openpi_camera_warning(fmt, () if no_images else tuple(IMAGE_FEATURES.values()), out)
-    if warning:
-        typer.echo(warning, err=True)
     columns = ("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     bar = Progress(*columns)
     job = bar.add_task(f"{task} ({mode}): successes", total=n)
     started: list[bool] = []
 
-    def on_start(found: int) -> None:  # every option and --out checked: the bar may open
-        if found:
-            typer.echo(f"resuming {out}: found {found} of {n} demonstrations")
-        bar.update(job, completed=found)
+    found, clock = [0], [time.perf_counter()]
+
+    def on_start(count: int) -> None:  # every option and --out checked: the bar may open
+        found[0], clock[0] = count, time.perf_counter()
+        # After the checks, so that a refused command stays one line.
+        warning = openpi_camera_warning(fmt, () if no_images else tuple(IMAGE_FEATURES.values()), out)
+        if warning:
+            typer.echo(warning, err=True)
+        if count:
+            typer.echo(f"resuming {out}: found {count} of {n} demonstrations")
+        bar.update(job, completed=count)
         bar.start()
         started.append(True)
 
     def on_attempt(done: int, tried: int, rec: object) -> None:
-        bar.update(job, completed=done, description=f"{task} ({mode}): {tried} tried, successes")
+        per_hour = 3600.0 * (done - found[0]) / max(time.perf_counter() - clock[0], 1e-9)
+        what = f"{task} ({mode}): {tried} tried, {per_hour:.0f} demos/h, successes"
+        bar.update(job, completed=done, description=what)
 
     try:
         with _interruptible(f"{out}: generating"):
             summary = generate(
                 task, mode, n, seed, out, fmt, model, images=not no_images, progress=on_attempt,
-                max_attempts=max_attempts, overwrite=overwrite, workers=workers, on_start=on_start,
+                max_attempts=max_attempts, overwrite=overwrite, on_start=on_start,
+                workers=workers if workers is not None else (0 if ray else 1), ray=ray,
             )  # fmt: skip
     finally:
         if started:

@@ -71,7 +71,8 @@ def test_worker_processes_log_every_attempt_in_seed_order(tmp_path: Path) -> Non
     assert summary.successes == 0 and summary.failures == {"no IK": 3}
     log = [json.loads(line) for line in (root / "meta" / "generate_log.jsonl").read_text().splitlines()]
     assert [row["seed"] for row in log] == [5, 6, 7]
-    assert json.loads((root / "meta" / "datafarm.json").read_text())["config"]["workers"] == 2
+    # How the run was spread is not provenance: the same dataset has the same meta/datafarm.json.
+    assert "workers" not in json.loads((root / "meta" / "datafarm.json").read_text())["config"]
 
 
 @pytest.mark.slow

@@ -11,7 +11,10 @@ reason ("no skeleton", "no placement", "no IK", "motion failure", "execution fai
 "rubric failure") and logged with its detail. The run stops at `n` successes or after
 `max_attempts` attempts (default 4 n). With `workers` > 1, attempts run in that many spawned
 processes (one core each), which plan, execute, score and encode (`prepare_episode`); this
-process commits their outcomes in seed order. With one worker, a success's images are encoded
+process commits their outcomes in seed order. With `ray` (`datafarm generate --ray`), actors on
+a Ray cluster run the attempts instead (`datafarm.pipeline.cluster`), committed here in the same
+way. However the attempts were spread, the dataset is byte for byte the same (the two files that
+record wall times, `meta/generate_log.jsonl` and `meta/alignment.jsonl`, excepted). With one worker, a success's images are encoded
 in a background thread (`background_encoding`) while the next attempt plans and executes (PNG
 encoding and planning both run mostly outside the GIL), and it is committed when that attempt
 is done (or at once when it was the last one needed); the dataset is byte for byte the one that
@@ -108,6 +111,7 @@ class GenerateConfig:
     overwrite: bool = False
     model: str | None = None
     workers: int = 1
+    ray: str | None = None
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -117,8 +121,10 @@ class GenerateConfig:
         check_format(self.fmt)
         if self.n < 1:
             raise InputError(f"--n must be >= 1, got {self.n}")
-        if self.workers < 1:
+        if self.workers < (0 if self.ray else 1):
             raise InputError(f"--workers must be >= 1, got {self.workers}")
+        if self.ray is not None and not self.ray.strip():
+            raise InputError("--ray needs an address, or 'local' to start a cluster on this machine")
         if self.max_attempts is not None and self.max_attempts < self.n:
             raise ConfigError(f"--max-attempts ({self.max_attempts}) must be >= --n ({self.n})")
 
@@ -287,15 +293,23 @@ _WORKER: dict[str, Any] = {}
 
 
 def _init_worker(
-    task: str, mode: str, model: str | None, planner: PlannerConfig | None, spec: DatasetSpec, images: bool
+    task: str,
+    mode: str,
+    model: str | ReferenceModel | None,
+    planner: PlannerConfig | None,
+    spec: DatasetSpec,
+    images: bool,
 ) -> None:
+    """Build this worker's planner hooks once; model: a bundle's path or the loaded bundle."""
     import signal
+    import threading
 
     import torch
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops us
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops us
     torch.set_num_threads(1)  # one core per worker
-    reference = ReferenceModel.load(model) if model is not None else None
+    reference = ReferenceModel.load(model) if isinstance(model, str) else model
     _WORKER.update(
         task=task, mode=mode, model=reference, spec=spec, images=images,
         hooks=planner_hooks(mode, reference, planner),
@@ -308,10 +322,20 @@ def _worker_attempt(seed: int) -> AttemptOutcome:
 
 
 def _outcomes(
-    seeds: Sequence[int], workers: int, run_here: Callable[[int], AttemptOutcome], init_args: tuple[Any, ...]
+    seeds: Sequence[int],
+    workers: int,
+    run_here: Callable[[int], AttemptOutcome],
+    init_args: tuple[Any, ...],
+    ray: str | None = None,
 ) -> Generator[AttemptOutcome, None, None]:
-    """Outcomes of `seeds` in seed order: run here one by one, or by `workers` processes (each
-    takes the next seed when it is free). Closing the iterator stops the workers."""
+    """Outcomes of `seeds` in seed order: run here one by one, by `workers` processes (each
+    takes the next seed when it is free), or by actors on the Ray cluster at `ray`
+    (`datafarm.pipeline.cluster`). Closing the iterator stops the workers."""
+    if ray is not None:
+        from datafarm.pipeline.cluster import ray_outcomes
+
+        yield from ray_outcomes(seeds, ray, workers, init_args)
+        return
     if workers == 1:
         yield from (run_here(s) for s in seeds)
         return
@@ -342,11 +366,17 @@ def _exit_on_signal(signum: int, frame: object) -> None:
 # ---------------------------------------------------------------- the run
 
 
+# How a run was spread over processes or a cluster: not part of the provenance, which is the same
+# (byte for byte) for the same dataset however it was run.
+ENGINE_FIELDS = ("workers", "ray")
+
+
 def _provenance(cfg: GenerateConfig, planner: PlannerConfig) -> dict[str, Any]:
+    config = {k: v for k, v in asdict(cfg).items() if k not in ENGINE_FIELDS}
     return {
         "datafarm_version": __version__,
         "command": "generate",
-        "config": asdict(cfg),
+        "config": config,
         "planner": json.loads(json.dumps(asdict(planner), default=str)),
         "complete": False,
     }
@@ -471,6 +501,7 @@ def generate(
     workers: int = 1,
     background_encoding: bool = True,
     on_start: Callable[[int], None] | None = None,
+    ray: str | None = None,
 ) -> GenerateSummary:
     """Generate `n` successful demonstrations of `task` into the LeRobot dataset at `out`.
 
@@ -478,8 +509,12 @@ def generate(
     while the next attempt runs (the module docstring); False: encode before the next attempt.
 
     workers: processes that run attempts side by side (`_outcomes`; 1: all in this process).
-    Outcomes are committed in seed order whichever worker finished first, so the dataset holds
-    the first `n` successes in seed order, as with one worker.
+    ray: run the attempts on a Ray cluster instead: "local" starts one on this machine with
+    `workers` CPUs (0: all cores), an address connects to a running one (`workers` actors, 0:
+    one per CPU); see `datafarm.pipeline.cluster`. Outcomes are committed in seed order
+    whichever worker finished first, so the dataset holds the first `n` successes in seed order,
+    as with one worker, byte for byte (`meta/generate_log.jsonl` and `meta/alignment.jsonl`
+    record wall times and differ; `meta/datafarm.json` leaves out how the run was spread).
     A dataset this function left unfinished at `out` is resumed (the module docstring);
     `overwrite` replaces a dataset datafarm wrote instead. on_start(found) is called once every
     check has passed, with the episodes found there (0 for a new dataset), before the first
@@ -488,9 +523,13 @@ def generate(
     options or output folders and DataError on a dataset that cannot be resumed (before
     anything is written), RunInterruptedError on Ctrl-C.
     """
-    cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers)
+    cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers, ray)
     check_mode(mode, model is not None)
     seeds = generation_seeds(cfg.attempts, seed)  # InputError if they would reach evaluation seeds
+    if ray is not None and ray != "local":
+        from datafarm.pipeline.cluster import check_reachable
+
+        check_reachable(ray)  # ConfigError now, not after the model has loaded
     spec = spec_for(fmt, tuple(IMAGE_FEATURES.values()) if images else (), source_prefix="datafarm")
     root = Path(out)
     check_dataset_root(root, overwrite=True)  # a file, unwritable or not ours: before the model loads
@@ -538,12 +577,15 @@ def _run(
     successes = writer.total_episodes
     if successes >= cfg.n or not seeds:
         return records
-    encoder = ThreadPoolExecutor(1, "datafarm-encode") if background_encoding and cfg.workers == 1 else None
+    here = cfg.workers == 1 and cfg.ray is None
+    encoder = ThreadPoolExecutor(1, "datafarm-encode") if background_encoding and here else None
 
     def run_here(s: int) -> AttemptOutcome:
         return attempt(task, s, spec, images, hooks, mode, reference, encoder=encoder)
 
-    outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, cfg.model, planner, spec, images))
+    # Ray's workers get the loaded model (through its object store); local processes its path.
+    model: str | ReferenceModel | None = reference if cfg.ray is not None else cfg.model
+    outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, model, planner, spec, images), cfg.ray)
     pending: AttemptOutcome | None = None  # a success still encoding in the background
     with (
         (meta / "generate_log.jsonl").open("a") as log_file,
