@@ -226,7 +226,7 @@ CASES: list[Case] = [
      ("--mode datafarm needs --model",), "ours"),
     ("generate: --format",
      lambda w, s: ["generate", "--task", "plate", "--format", "v2", "--out", str(s / "d")],
-     ("--format must be one of ['v21', 'v30'], got 'v2'",), "ours"),
+     ("--format must be one of ['lerobot', 'openpi', 'v21', 'v30'], got 'v2'",), "ours"),
     ("generate: --n 0", lambda w, s: ["generate", "--task", "plate", "--n", "0", "--out", str(s / "d")],
      ("Invalid value for '--n'", "greater than or equal to 1"), "usage"),
     ("generate: --n negative",
@@ -255,6 +255,12 @@ CASES: list[Case] = [
      ("partial: holds 1 demonstrations generated with other settings: --task ('plate' there, 'tray' now); "
       "run with those to resume it, or pass --overwrite",),
      "ours"),
+    ("generate: --ray nobody listens",
+     lambda w, s: ["generate", "--task", "plate", "--ray", "127.0.0.1:1", "--out", str(s / "d")],
+     ("--ray 127.0.0.1:1: no Ray cluster answers there (Connection refused)",), "ours"),
+    ("generate: --ray not an address",
+     lambda w, s: ["generate", "--task", "plate", "--ray", "head-node", "--out", str(s / "d")],
+     ("--ray head-node: expected 'local', 'auto', HOST:PORT or ray://HOST:PORT",), "ours"),
     # ---- generate: --model
     ("generate: --model missing",
      lambda w, s: ["generate", "--task", "plate", "--model", str(s / "m"), "--out", str(s / "d")],
