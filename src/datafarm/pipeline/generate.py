@@ -14,11 +14,11 @@ processes (one core each), which plan, execute, score and encode (`prepare_episo
 process commits their outcomes in seed order. With `ray` (`datafarm generate --ray`), actors on
 a Ray cluster run the attempts instead (`datafarm.pipeline.cluster`), committed here in the same
 way. However the attempts were spread, the dataset is byte for byte the same (the two files that
-record wall times, `meta/generate_log.jsonl` and `meta/alignment.jsonl`, excepted). With one worker, a success's images are encoded
-in a background thread (`background_encoding`) while the next attempt plans and executes (PNG
-encoding and planning both run mostly outside the GIL), and it is committed when that attempt
-is done (or at once when it was the last one needed); the dataset is byte for byte the one that
-encoding in the foreground writes.
+record wall times, `meta/generate_log.jsonl` and `meta/alignment.jsonl`, excepted). With one
+worker, a success's images are encoded in a background thread (`background_encoding`) while the
+next attempt plans and executes (PNG encoding and planning both run mostly outside the GIL), and
+it is committed when that attempt is done (or at once when it was the last one needed); the
+dataset is byte for byte the one that encoding in the foreground writes.
 
 Time is accounted per stage: plan (the planner), execute (physics and capture, minus
 rendering), render (the cameras), write (the dataset: encoding, in the background thread's own
