@@ -94,13 +94,24 @@ def test_convert_warns_when_openpi_lacks_cameras(tmp_path: Path) -> None:
 
 
 def test_generate_warns_for_openpi_without_images(tmp_path: Path) -> None:
-    res = _invoke(
-        "generate", "--task", "plate", "--out", str(tmp_path / "x"), "--no-images", "--format", "nope"
-    )
-    assert isinstance(res.exception, InputError)  # type: ignore[attr-defined]
+    """The warning comes once every check has passed (a refused command stays one line): here a
+    run that resumes a finished --no-images dataset, so it starts and has nothing left to do."""
+    from datafarm.pipeline.generate import GenerateConfig, _provenance
+    from datafarm.planning.tamp import PlannerConfig
+
     res = _invoke("generate", "--task", "plate", "--out", str(tmp_path / "x"), "--no-images", "--mode", "bad")
+    assert isinstance(res.exception, InputError) and "warning" not in res.output  # type: ignore[attr-defined]
+    assert not (tmp_path / "x").exists()
+    root = tmp_path / "done"
+    prov = _provenance(GenerateConfig("plate", n=1, images=False), PlannerConfig())
+    LeRobotWriter(root, spec_for("openpi", (), source_prefix="datafarm"), provenance=prov).add_episode(
+        make_episode(np.random.default_rng(0), 0)
+    )
+    (root / "meta" / "alignment.jsonl").write_text(json.dumps({"episode_index": 0, "seed": 0}) + "\n")
+    res = _invoke("generate", "--task", "plate", "--n", "1", "--out", str(root), "--no-images")
+    assert res.exit_code == 0, res.output  # type: ignore[attr-defined]
     assert "warning" in res.output and "wrist_image_left" in res.output  # type: ignore[attr-defined]
-    assert isinstance(res.exception, InputError) and not (tmp_path / "x").exists()  # type: ignore[attr-defined]
+    assert "found 1 of 1" in res.output  # type: ignore[attr-defined]
 
 
 def test_convert_bad_input_leaves_nothing(tmp_path: Path, rendered: dict[str, np.ndarray]) -> None:  # noqa: F811
