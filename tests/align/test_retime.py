@@ -29,6 +29,7 @@ from datafarm.align.retime import (
     group_rows,
     group_width,
     initial_durations,
+    initial_theta,
     junction_samples,
     junction_speeds,
     limit_penalty,
@@ -38,6 +39,7 @@ from datafarm.align.retime import (
     pchip_slopes,
     resolve_v_grip,
     retime,
+    retime_preset,
     retiming_objective,
     spline_accelerations,
     spline_limit_ratios,
@@ -682,6 +684,35 @@ def test_halving_stops_once_every_row_has_plateaued() -> None:
 def test_bad_schedules_raise(changes: dict[str, object]) -> None:
     with pytest.raises(ConfigError, match=r"schedule|stage|plateau"):
         replace(RetimeConfig(), **changes)
+
+
+def test_the_min_jerk_start_is_a_bounded_bell_and_constant_is_the_papers() -> None:
+    assert RetimeConfig().initial_profile == "constant"
+    torch.testing.assert_close(initial_theta(64, "constant"), torch.zeros(64, dtype=torch.float64))
+    theta = initial_theta(64, "min_jerk")
+    alpha = time_fractions(theta[None])[0].numpy()
+    np.testing.assert_allclose(alpha, alpha[::-1], rtol=1e-9)  # as slow into the end as out of the start
+    assert alpha[0] > alpha[16] > alpha[31]  # slow near the gripper events, fastest mid-stroke
+    assert alpha.max() / alpha.min() <= math.exp(2 * 0.95)  # inside the parameterisation's e^2
+    # The ends are the clipped ones: min-jerk's pace would stop there, ours creeps (a speed ratio
+    # to mid-stroke of 3, where the unclipped pace falls to 0).
+    assert alpha[0] == pytest.approx(alpha.max()) and 2.5 < alpha.max() / alpha.min() < 3.5
+    with pytest.raises(ConfigError, match="initial_profile"):
+        RetimeConfig(initial_profile="trapezoid")
+
+
+def test_the_fast_preset_retimes_within_the_limits_and_says_so() -> None:
+    cfg = retime_preset("fast")
+    assert cfg == RetimeConfig.fast() and cfg.schedule == "halving" and cfg.initial_profile == "min_jerk"
+    assert retime_preset("paper") == RetimeConfig()
+    with pytest.raises(ConfigError, match=r"--retime must be one of \['paper', 'fast'\]"):
+        retime_preset("quick")
+    cost = _random_cost(6, torch.float64)
+    strokes = [smooth_stroke(np.random.default_rng(13), 30, 0.3)]
+    small = replace(cfg, n_candidates=4, stage_keep=(4, 2, 1), stage_iterations=(3, 3, 3), n_intervals=8)
+    (out,) = retime(strokes, cost, small)
+    assert out.record.schedule == "halving" and out.record.initial_profile == "min_jerk"
+    check_retimed([out], strokes, 0.01)
 
 
 class _BundleLike:

@@ -96,6 +96,7 @@ from datafarm.rates import F_HZ
 from datafarm.robot.limits import LIMITS, JointLimits
 
 SCHEDULES = ("paper", "halving")
+INITIAL_PROFILES = ("constant", "min_jerk")
 DEFAULT_V_GRIP = 0.07  # rad/s, the paper's mean joint speed next to gripper events in DROID
 TIME_TOL = 1e-9  # s; a duration within this of k / F or k dt counts as exactly on the grid
 MIN_STEP = 1e-9  # rad; consecutive waypoints closer than this are duplicates
@@ -136,6 +137,11 @@ class RetimeConfig:
     on the best stage_keep[k] candidates of each stroke by the optimised objective (the first
     stage keeps all), and the last stage stops once every surviving candidate's objective has
     improved by less than plateau_tol (relative) over plateau_window steps.
+
+    initial_profile: the time fractions every candidate starts from: "constant" (theta = 0,
+    constant path speed: the paper's) or "min_jerk" (`initial_theta`: a minimum-jerk pace, slow
+    near both gripper events and fastest mid-stroke, within the e^2 ratio the parameterisation
+    allows). `RetimeConfig.fast()` is the measured fast preset (see its docstring).
     """
 
     n_intervals: int = 64
@@ -164,6 +170,24 @@ class RetimeConfig:
     stage_keep: tuple[int, ...] = (16, 4, 1)
     plateau_window: int = 20
     plateau_tol: float = 1e-3
+    initial_profile: str = "constant"
+
+    @classmethod
+    def fast(cls) -> RetimeConfig:
+        """The fast preset: successive halving 16 -> 4 -> 1 candidates per stroke over 30 / 50 /
+        100 Adam steps, twice the paper's learning rates, minimum-jerk start. About 10x fewer
+        candidate-steps than the paper's 16 x 500 (8.2x less wall time on bench_retime's 6
+        strokes with the demo's Fisher-trained model, 1 thread); the selected c_traj was 6.9 %
+        higher on average (22 % on the worst stroke), boundary speeds within 0.05 rad/s of
+        v_grip (the paper's schedule: 0.04), no limit violations. For comparison, the paper's
+        schedule started from "min_jerk" instead of "constant" changed its own selected c_traj
+        by -6 % on average (-21 % to +16 % per stroke): differences of this size are within
+        the optimisation's sensitivity to where it starts.
+        """
+        return cls(
+            schedule="halving", stage_iterations=(30, 50, 100), stage_keep=(16, 4, 1),
+            lr_theta=0.16, lr_tau=0.075, initial_profile="min_jerk",
+        )  # fmt: skip
 
     def __post_init__(self) -> None:
         for name, low in (
@@ -212,8 +236,23 @@ class RetimeConfig:
                 "RetimeConfig: the halving schedule needs stage_iterations >= 1 and stage_keep of the same "
                 f"length, non-increasing from n_candidates to >= 1; got {its} and {keep}"
             )
+        if self.initial_profile not in INITIAL_PROFILES:
+            raise ConfigError(
+                f"RetimeConfig.initial_profile must be one of {INITIAL_PROFILES}, "
+                f"got {self.initial_profile!r}"
+            )
         if self.plateau_window < 1 or not self.plateau_tol >= 0:
             raise ConfigError("RetimeConfig: plateau_window must be >= 1 and plateau_tol >= 0")
+
+
+PRESETS = ("paper", "fast")
+
+
+def retime_preset(name: str) -> RetimeConfig:
+    """The RetimeConfig of a named preset: "paper" (the defaults) or "fast" (`RetimeConfig.fast`)."""
+    if name not in PRESETS:
+        raise ConfigError(f"--retime must be one of {list(PRESETS)}, got {name!r}")
+    return RetimeConfig.fast() if name == "fast" else RetimeConfig()
 
 
 # ---------------------------------------------------------------- the time scaling
@@ -738,15 +777,35 @@ class _Adam:
         return self.theta.detach(), self.log_tau.detach().exp()
 
 
+def initial_theta(n_intervals: int, profile: str, dtype: torch.dtype = torch.float64) -> Tensor:
+    """The starting theta (M,) of `RetimeConfig.initial_profile`.
+
+    "constant": zeros (equal time fractions). "min_jerk": the time fractions of arc-length
+    intervals m / M under the minimum-jerk pace s(u) = 10u^3 - 15u^4 + 6u^5 (u = t / tau), as
+    log-fractions about their median clipped to tanh's (-0.95, 0.95): the pace is bell-shaped but
+    stays within the ratio e^2 that alpha = softmax(tanh(theta)) allows, so the strokes' ends are
+    slow, not stopped.
+    """
+    if profile == "constant":
+        return torch.zeros(n_intervals, dtype=dtype)
+    s = np.linspace(0.0, 1.0, n_intervals + 1)
+    u = np.linspace(0.0, 1.0, 20001)
+    t = np.interp(s, u * u * u * (10.0 + u * (-15.0 + 6.0 * u)), u)  # the inverse pace t(s) / tau
+    log_alpha = np.log(np.diff(t))
+    return torch.as_tensor(np.arctanh(np.clip(log_alpha - np.median(log_alpha), -0.95, 0.95)), dtype=dtype)
+
+
 def optimise_timing(
     path: ArcLengthPath, tau0: Tensor, model: CostModel, config: RetimeConfig, v_grip: float
 ) -> tuple[Tensor, Tensor]:
-    """Adam on (theta, log tau) of B candidates at once from theta = 0, tau = tau0 (B,), on the
-    config's schedule (the paper's: `iterations` steps for all; or `optimise_halving`).
+    """Adam on (theta, log tau) of B candidates at once from theta = `initial_theta` (the paper's:
+    0), tau = tau0 (B,), on the config's schedule (the paper's: `iterations` steps for all; or
+    `optimise_halving`).
 
     Returns the final (theta (B, M), tau (B,)), detached.
     """
-    theta0 = torch.zeros(len(tau0), config.n_intervals, dtype=tau0.dtype, device=tau0.device)
+    start = initial_theta(config.n_intervals, config.initial_profile, tau0.dtype).to(tau0.device)
+    theta0 = start[None, :].expand(len(tau0), -1).clone()
     if config.schedule == "halving":
         return optimise_halving(path, theta0, tau0, model, config, v_grip)
     adam = _Adam(theta0, tau0.log(), config)
@@ -963,7 +1022,8 @@ class RetimeRecord:
     v_ratio, a_ratio: peak fractions of the (scaled) limits as checked (`executed_limit_ratios`);
     n_rejected: candidates over a limit; fallback: whether the slow-down fallback was used;
     seconds: this stroke's share (1 / number of strokes) of the batch's wall time; schedule:
-    the optimisation schedule that ran (`RetimeConfig.schedule`).
+    the optimisation schedule that ran (`RetimeConfig.schedule`); initial_profile: where its
+    candidates started (`RetimeConfig.initial_profile`).
     """
 
     tau: float
@@ -978,6 +1038,7 @@ class RetimeRecord:
     fallback: bool
     seconds: float
     schedule: str = "paper"
+    initial_profile: str = "constant"
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -1153,6 +1214,7 @@ def _finish(
         v_start=float(check.v_start[0]), v_end=float(check.v_end[0]), v_ratio=float(check.v_ratio[0]),
         a_ratio=float(check.a_ratio[0]), n_rejected=choice.n_rejected, n_candidates=config.n_candidates,
         fallback=choice.fallback, seconds=seconds, schedule=config.schedule,
+        initial_profile=config.initial_profile,
     )  # fmt: skip
     alpha = time_fractions(choice.theta)[0].double().cpu().numpy()
     cuts = tuple(int(k) for k in check.cuts[0].tolist() if k >= 0)
