@@ -255,6 +255,9 @@ CASES: list[Case] = [
      ("partial: holds 1 demonstrations generated with other settings: --task ('plate' there, 'tray' now); "
       "run with those to resume it, or pass --overwrite",),
      "ours"),
+    ("generate: --retime",
+     lambda w, s: ["generate", "--task", "plate", "--retime", "quick", "--out", str(s / "d")],
+     ("--retime must be one of ['paper', 'fast'], got 'quick'",), "ours"),
     ("generate: --ray nobody listens",
      lambda w, s: ["generate", "--task", "plate", "--ray", "127.0.0.1:1", "--out", str(s / "d")],
      ("--ray 127.0.0.1:1: no Ray cluster answers there (Connection refused)",), "ours"),

@@ -203,6 +203,9 @@ def generate_cmd(
     ray: str | None = typer.Option(
         None, "--ray", help="Ray cluster to run on: 'local' starts one here, 'auto' or HOST:PORT joins one."
     ),
+    retime: str = typer.Option(
+        "paper", "--retime", help="Retiming: paper (16 x 500 Adam steps) or fast (halving, ~8x less time)."
+    ),
 ) -> None:
     """Generate demonstrations: scene -> TAMP plan -> MuJoCo execution -> rubric -> LeRobot dataset.
 
@@ -248,7 +251,7 @@ def generate_cmd(
             summary = generate(
                 task, mode, n, seed, out, fmt, model, images=not no_images, progress=on_attempt,
                 max_attempts=max_attempts, overwrite=overwrite, on_start=on_start,
-                workers=workers if workers is not None else (0 if ray else 1), ray=ray,
+                workers=workers if workers is not None else (0 if ray else 1), ray=ray, retime=retime,
             )  # fmt: skip
     finally:
         if started:

@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from datafarm import __version__
+from datafarm.align.retime import retime_preset
 from datafarm.errors import ConfigError, DataError, DatafarmError, InputError, RunInterruptedError
 from datafarm.export.formats import DEFAULT_FORMAT, check_format, spec_for
 from datafarm.export.lerobot import (
@@ -94,7 +95,8 @@ log = logging.getLogger(__name__)
 STAGES = ("plan", "execute", "render", "write")
 # GenerateConfig fields that decide a dataset's content: a resumed run must share them
 # (n, max_attempts and workers may change: the dataset holds the first successes in seed order).
-RESUME_FIELDS = ("task", "mode", "seed", "fmt", "images", "model")
+RESUME_FIELDS = ("task", "mode", "seed", "fmt", "images", "model", "retime")
+RESUME_DEFAULTS = {"retime": "paper"}  # of fields that datasets written before them lack
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,7 @@ class GenerateConfig:
     model: str | None = None
     workers: int = 1
     ray: str | None = None
+    retime: str = "paper"
 
     def __post_init__(self) -> None:
         if self.task not in TASKS:
@@ -123,6 +126,7 @@ class GenerateConfig:
             raise InputError(f"--n must be >= 1, got {self.n}")
         if self.workers < (0 if self.ray else 1):
             raise InputError(f"--workers must be >= 1, got {self.workers}")
+        retime_preset(self.retime)  # ConfigError naming the presets
         if self.ray is not None and not self.ray.strip():
             raise InputError("--ray needs an address, or 'local' to start a cluster on this machine")
         if self.max_attempts is not None and self.max_attempts < self.n:
@@ -299,8 +303,10 @@ def _init_worker(
     planner: PlannerConfig | None,
     spec: DatasetSpec,
     images: bool,
+    retime: str = "paper",
 ) -> None:
-    """Build this worker's planner hooks once; model: a bundle's path or the loaded bundle."""
+    """Build this worker's planner hooks once; model: a bundle's path or the loaded bundle;
+    retime: the retiming preset (`retime_preset`)."""
     import signal
     import threading
 
@@ -312,7 +318,7 @@ def _init_worker(
     reference = ReferenceModel.load(model) if isinstance(model, str) else model
     _WORKER.update(
         task=task, mode=mode, model=reference, spec=spec, images=images,
-        hooks=planner_hooks(mode, reference, planner),
+        hooks=planner_hooks(mode, reference, planner, retiming=retime_preset(retime)),
     )  # fmt: skip
 
 
@@ -392,7 +398,7 @@ def _differences(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
     diffs = []
     before, now = old.get("config") or {}, new["config"]
     for key in RESUME_FIELDS:
-        a, b = before.get(key), now[key]
+        a, b = before.get(key, RESUME_DEFAULTS.get(key)), now[key]
         if key == "model" and a is not None and b is not None:
             a, b = str(Path(a).resolve()), str(Path(b).resolve())
         if a != b:
@@ -502,6 +508,7 @@ def generate(
     background_encoding: bool = True,
     on_start: Callable[[int], None] | None = None,
     ray: str | None = None,
+    retime: str = "paper",
 ) -> GenerateSummary:
     """Generate `n` successful demonstrations of `task` into the LeRobot dataset at `out`.
 
@@ -511,10 +518,12 @@ def generate(
     workers: processes that run attempts side by side (`_outcomes`; 1: all in this process).
     ray: run the attempts on a Ray cluster instead: "local" starts one on this machine with
     `workers` CPUs (0: all cores), an address connects to a running one (`workers` actors, 0:
-    one per CPU); see `datafarm.pipeline.cluster`. Outcomes are committed in seed order
-    whichever worker finished first, so the dataset holds the first `n` successes in seed order,
-    as with one worker, byte for byte (`meta/generate_log.jsonl` and `meta/alignment.jsonl`
-    record wall times and differ; `meta/datafarm.json` leaves out how the run was spread).
+    one per CPU); see `datafarm.pipeline.cluster`. retime: the retiming preset of the modes that
+    retime ("paper": the paper's 16 x 500 Adam steps; "fast": `RetimeConfig.fast`). Outcomes
+    are committed in seed order whichever worker finished first, so the dataset holds the first
+    `n` successes in seed order, as with one worker, byte for byte (`meta/generate_log.jsonl`
+    and `meta/alignment.jsonl` record wall times and differ; `meta/datafarm.json` leaves out how
+    the run was spread).
     A dataset this function left unfinished at `out` is resumed (the module docstring);
     `overwrite` replaces a dataset datafarm wrote instead. on_start(found) is called once every
     check has passed, with the episodes found there (0 for a new dataset), before the first
@@ -523,7 +532,9 @@ def generate(
     options or output folders and DataError on a dataset that cannot be resumed (before
     anything is written), RunInterruptedError on Ctrl-C.
     """
-    cfg = GenerateConfig(task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers, ray)
+    cfg = GenerateConfig(
+        task, mode, n, seed, fmt, images, max_attempts, overwrite, model, workers, ray, retime
+    )  # fmt: skip
     check_mode(mode, model is not None)
     seeds = generation_seeds(cfg.attempts, seed)  # InputError if they would reach evaluation seeds
     if ray is not None and ray != "local":
@@ -534,7 +545,7 @@ def generate(
     root = Path(out)
     check_dataset_root(root, overwrite=True)  # a file, unwritable or not ours: before the model loads
     reference = ReferenceModel.load(model) if model is not None else None
-    hooks = planner_hooks(mode, reference, planner)
+    hooks = planner_hooks(mode, reference, planner, retiming=retime_preset(retime))
     provenance = _provenance(cfg, hooks.planner)
     writer = _open_dataset(root, spec, provenance, overwrite)
     found = writer.total_episodes
@@ -585,7 +596,8 @@ def _run(
 
     # Ray's workers get the loaded model (through its object store); local processes its path.
     model: str | ReferenceModel | None = reference if cfg.ray is not None else cfg.model
-    outcomes = _outcomes(seeds, cfg.workers, run_here, (task, mode, model, planner, spec, images), cfg.ray)
+    init = (task, mode, model, planner, spec, images, cfg.retime)
+    outcomes = _outcomes(seeds, cfg.workers, run_here, init, cfg.ray)
     pending: AttemptOutcome | None = None  # a success still encoding in the background
     with (
         (meta / "generate_log.jsonl").open("a") as log_file,
