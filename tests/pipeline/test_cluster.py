@@ -61,17 +61,32 @@ def test_a_local_ray_cluster_writes_the_same_bytes_as_one_process(tmp_path: Path
     assert [row["seed"] for row in log] == [0, 1] and all(r["seconds"]["plan"] > 0 for r in log)
 
 
+def _parent(pid: int) -> int:
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return 0
+    return int(stat.rsplit(")", 1)[1].split()[1])
+
+
 def _actor_pids() -> list[int]:
-    """Processes whose title Ray set to one of our attempt actors'."""
-    pids = []
+    """This process's descendants whose title Ray set to one of our attempt actors' (the local
+    cluster's raylet is our child, its workers its children): never another run's workers."""
+    me, pids = os.getpid(), []
     for proc in Path("/proc").iterdir():
-        if proc.name.isdigit():
-            try:
-                cmd = (proc / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if b"AttemptActor" in cmd:
-                pids.append(int(proc.name))
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if b"AttemptActor" not in cmd:
+            continue
+        pid = ancestor = int(proc.name)
+        while ancestor > 1 and ancestor != me:
+            ancestor = _parent(ancestor)
+        if ancestor == me:
+            pids.append(pid)
     return pids
 
 

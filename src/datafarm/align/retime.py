@@ -182,7 +182,12 @@ class RetimeConfig:
         v_grip (the paper's schedule: 0.04), no limit violations. For comparison, the paper's
         schedule started from "min_jerk" instead of "constant" changed its own selected c_traj
         by -6 % on average (-21 % to +16 % per stroke): differences of this size are within
-        the optimisation's sensitivity to where it starts.
+        the optimisation's sensitivity to where it starts. On the 7 strokes of a real `plate`
+        plan (seed 0, the same model) the trade is worse: retiming took 47 s against 187 s
+        (3.9x, both on contended cores), the selected c_traj was 1.5x the paper schedule's on
+        average (1.08-1.97x; all of them under 2, far under the model's p90), and two strokes
+        ended 0.06-0.075 rad/s off v_grip (the paper's: at most 0.034). It is an option, not
+        the default.
         """
         return cls(
             schedule="halving", stage_iterations=(30, 50, 100), stage_keep=(16, 4, 1),
