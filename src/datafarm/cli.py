@@ -529,5 +529,5 @@ def run() -> None:
     except DatafarmError as exc:
         if _DEBUG[0]:
             raise
-        print(f"datafarm: error: {exc}", file=sys.stderr)
+        print("datafarm: error: " + " ".join(str(exc).split()), file=sys.stderr)  # one line, always
         sys.exit(2)

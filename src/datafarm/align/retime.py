@@ -384,7 +384,13 @@ def _clean_stroke(index: int, q: np.ndarray) -> np.ndarray:
         raise InputError(
             f"stroke {index}: waypoint {int(np.argmax(~np.isfinite(q).all(axis=1)))} is not finite"
         )
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(q, axis=0), axis=1) > MIN_STEP])
+    with np.errstate(over="ignore"):
+        steps = np.linalg.norm(np.diff(q, axis=0), axis=1)  # (n - 1,)
+    if not np.isfinite(steps.sum()):
+        raise InputError(
+            f"stroke {index}: joint-space length overflows (waypoints up to {np.abs(q).max():.3g} rad)"
+        )
+    keep = np.concatenate([[True], steps > MIN_STEP])
     out = q[keep]
     out[-1] = q[-1]  # the end configuration (a gripper event) is kept exactly
     if len(out) < 2:

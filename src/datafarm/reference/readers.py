@@ -53,6 +53,12 @@ from datafarm.robot.limits import LIMITS, JointLimits
 
 log = logging.getLogger(__name__)
 
+
+def _reason(exc: BaseException) -> str:
+    """A library's error text on one line (pyarrow's thrift errors, for one, end in a newline)."""
+    return " ".join(str(exc).split())
+
+
 Format = Literal["auto", "lerobot", "rlds"]
 INFO_PATH = "meta/info.json"
 PROVENANCE_PATH = "meta/datafarm.json"  # datafarm's writers' provenance (export.lerobot)
@@ -134,7 +140,7 @@ def _load_json(path: Path) -> Any:
     except FileNotFoundError:
         raise DataError(f"{path}: not found") from None
     except (OSError, json.JSONDecodeError) as exc:
-        raise DataError(f"{path}: cannot be read as JSON ({exc})") from None
+        raise DataError(f"{path}: cannot be read as JSON ({_reason(exc)})") from None
 
 
 def _info_field(info: Mapping[str, Any], key: str, where: Path) -> Any:
@@ -344,7 +350,7 @@ def _open_parquet(path: Path) -> pq.ParquetFile:
     try:
         return pq.ParquetFile(path)
     except (pa.ArrowException, OSError) as exc:
-        raise DataError(f"{path}: not a readable parquet file ({exc})") from None
+        raise DataError(f"{path}: not a readable parquet file ({_reason(exc)})") from None
 
 
 def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
@@ -354,7 +360,7 @@ def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
     try:
         return pf.read(columns=columns)
     except (pa.ArrowException, OSError) as exc:
-        raise DataError(f"{path}: cannot read columns {columns} ({exc})") from None
+        raise DataError(f"{path}: cannot read columns {columns} ({_reason(exc)})") from None
 
 
 def _first_task(tasks_field: Any) -> str | None:
@@ -380,7 +386,7 @@ def _iter_jsonl(path: Path) -> Iterator[dict[str, Any]]:
             try:
                 row = json.loads(line)
             except json.JSONDecodeError as exc:
-                raise DataError(f"{path}: line {lineno} is not JSON ({exc})") from None
+                raise DataError(f"{path}: line {lineno} is not JSON ({_reason(exc)})") from None
             if not isinstance(row, dict):
                 raise DataError(f"{path}: line {lineno} is not a JSON object")
             yield row
@@ -527,7 +533,7 @@ def _iter_episode_tables(path: Path, columns: list[str], wanted: set[int]) -> It
         try:
             batch = pf.read_row_group(rg, columns=columns)
         except (pa.ArrowException, OSError) as exc:
-            raise DataError(f"{path}: row group {rg} cannot be read ({exc})") from None
+            raise DataError(f"{path}: row group {rg} cannot be read ({_reason(exc)})") from None
         ep_col = batch.column("episode_index").to_numpy()
         for index, start, stop in _runs(ep_col):
             if index != current:
@@ -632,7 +638,7 @@ def iter_rlds(path: str | Path, split: str = "train") -> Iterator[tuple[Episode,
         builder = tfds.builder_from_directory(str(path))
         dataset = builder.as_dataset(split=split, decoders=_rlds_image_decoders(builder, tfds) or None)
     except Exception as exc:  # tfds raises many unrelated types for a bad directory
-        raise DataError(f"{path}: not a readable TFDS/RLDS dataset ({exc})") from None
+        raise DataError(f"{path}: not a readable TFDS/RLDS dataset ({_reason(exc)})") from None
     for index, episode in enumerate(dataset):
         steps = episode["steps"].map(_rlds_select)
         # One batch per episode: DROID episodes are at most a few thousand steps.
