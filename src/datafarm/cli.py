@@ -211,8 +211,8 @@ def generate_cmd(
 
     An interrupted run is resumed by the same command: it keeps the episodes committed at --out
     and goes on to --n (different settings are refused, naming them). The dataset is the same,
-    byte for byte, with one process, with --workers N and with --ray (the files that record wall
-    times, meta/generate_log.jsonl and meta/alignment.jsonl, excepted).
+    byte for byte, with one process and with --ray under the same OMP_NUM_THREADS (the files that
+    record wall times, meta/generate_log.jsonl and meta/alignment.jsonl, excepted).
     """
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeElapsedColumn

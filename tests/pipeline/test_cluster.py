@@ -7,16 +7,17 @@ import hashlib
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
 
 import pytest
-import torch
 
 from datafarm.errors import ConfigError, InputError
-from datafarm.pipeline.cluster import WORKER_FAILURE, check_reachable
-from datafarm.pipeline.generate import GenerateConfig, generate
+from datafarm.pipeline.cluster import check_reachable
+from datafarm.pipeline.generate import GenerateConfig
 
 # The files that record wall times (per-attempt seconds, the aligners' clocks): everything else
 # of a dataset is the same byte for byte however the run was spread.
@@ -46,16 +47,28 @@ def test_addresses_are_checked_before_any_work() -> None:
         GenerateConfig("plate", ray=" ")
 
 
+def _generate(out: Path, *options: str, images: bool = False) -> subprocess.CompletedProcess[str]:
+    """`datafarm generate --task tray --n 2` in a subprocess with one BLAS/OpenMP thread: the
+    dataset's bytes depend on the thread count (OpenBLAS splits its sums by it), and Ray starts
+    its workers with one unless the caller sets it, so the comparisons pin it everywhere."""
+    exe = Path(sys.executable).with_name("datafarm")
+    argv = [str(exe), "generate", "--task", "tray", "--n", "2", "--max-attempts", "3", "--out", str(out)]
+    env = os.environ | {"OMP_NUM_THREADS": "1"}
+    return subprocess.run(
+        [*argv, *([] if images else ["--no-images"]), *options], env=env, capture_output=True, text=True,
+        timeout=1800, check=True,
+    )  # fmt: skip
+
+
 @pytest.mark.slow
 def test_a_local_ray_cluster_writes_the_same_bytes_as_one_process(tmp_path: Path) -> None:
-    """Tray seeds 0 and 1, images on, in this process and on a local 2-CPU Ray cluster: every
-    file but the two that record wall times is identical, and the log has both attempts."""
-    torch.set_num_threads(1)  # the workers' setting
-    one = generate("tray", n=2, seed=0, out=tmp_path / "one", max_attempts=3)
-    ray = generate("tray", n=2, seed=0, out=tmp_path / "ray", max_attempts=3, workers=2, ray="local")
-    assert one.successes == ray.successes == 2
+    """Tray seeds 0 and 1, images on, through the CLI in one process and on a local 2-CPU Ray
+    cluster: every file but the two that record wall times is identical, and the log has both
+    attempts in seed order."""
+    _generate(tmp_path / "one", images=True)
+    _generate(tmp_path / "ray", "--ray", "local", "--workers", "2", images=True)
     a, b = digests(tmp_path / "one"), digests(tmp_path / "ray")
-    assert any(k.endswith(".parquet") for k in a)
+    assert sum(k.endswith(".parquet") for k in a) == 2
     assert a == b, sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     log = [json.loads(x) for x in (tmp_path / "ray" / "meta" / "generate_log.jsonl").read_text().splitlines()]
     assert [row["seed"] for row in log] == [0, 1] and all(r["seconds"]["plan"] > 0 for r in log)
@@ -93,12 +106,11 @@ def _actor_pids() -> list[int]:
 @pytest.mark.slow
 def test_an_attempt_whose_worker_is_killed_is_retried(tmp_path: Path) -> None:
     """SIGKILL one Ray worker while it plans: its seed is retried once on a fresh worker, and the
-    dataset holds the same episodes as a run where nothing was killed."""
-    torch.set_num_threads(1)
+    dataset holds the same bytes as a run where nothing was killed."""
     killed: list[int] = []
 
     def kill_one() -> None:
-        deadline = time.monotonic() + 120.0
+        deadline = time.monotonic() + 300.0
         while time.monotonic() < deadline and not killed:
             pids = _actor_pids()
             if len(pids) >= 2:
@@ -109,12 +121,10 @@ def test_an_attempt_whose_worker_is_killed_is_retried(tmp_path: Path) -> None:
 
     thread = threading.Thread(target=kill_one, daemon=True)
     thread.start()
-    out = generate(
-        "tray", n=2, seed=0, out=tmp_path / "ray", images=False, max_attempts=3, workers=2, ray="local"
-    )
+    _generate(tmp_path / "ray", "--ray", "local", "--workers", "2")
     thread.join()
     assert killed, "no worker was killed"
-    assert out.successes == 2 and WORKER_FAILURE not in out.failures
-    ref = generate("tray", n=2, seed=0, out=tmp_path / "one", images=False, max_attempts=3)
+    log = [json.loads(x) for x in (tmp_path / "ray" / "meta" / "generate_log.jsonl").read_text().splitlines()]
+    assert [(row["seed"], row["outcome"]) for row in log] == [(0, "success"), (1, "success")]
+    _generate(tmp_path / "one")
     assert digests(tmp_path / "ray") == digests(tmp_path / "one")
-    assert [r.seed for r in out.attempts] == [r.seed for r in ref.attempts]

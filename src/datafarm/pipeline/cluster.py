@@ -8,7 +8,8 @@ process; workers return encoded episodes, so the cluster's nodes need no shared 
 - **The cluster**: ``address = "local"`` starts a Ray cluster on this machine with `cpus` CPUs
   (stopped again when the run ends); any other address (``"auto"``, ``"HOST:6379"``,
   ``"ray://HOST:10001"``) connects to a running one, whose nodes must have datafarm installed.
-  ``MUJOCO_GL`` is passed to the workers (offscreen rendering), and each uses one torch thread.
+  ``MUJOCO_GL`` (offscreen rendering) and the caller's BLAS/OpenMP thread settings are passed
+  to the workers, which use one torch thread each, as the local worker processes do.
 - **Workers**: one actor per CPU (`AttemptActor`, ``num_cpus=1``), capped by the number of seeds.
   Each builds its planner hooks once from the reference model, which the caller loads once and
   puts in Ray's object store (not one file read per worker or per attempt). A free actor takes
@@ -42,6 +43,7 @@ from datafarm.pipeline.generate import (
 from datafarm.reference.bundle import ReferenceModel
 
 LOCAL = "local"
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 RETRIES = 1  # extra tries of an attempt whose worker failed
 WORKER_FAILURE = "worker failure"
 
@@ -73,7 +75,12 @@ def connect(address: str, cpus: int) -> bool:
 
     if ray.is_initialized():
         return False
-    env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "OMP_NUM_THREADS": "1"}
+    # The caller's thread settings, as spawned local workers inherit them: OpenBLAS splits its
+    # sums by thread count, so a worker with other settings writes other bytes (measured: the
+    # second tray episode differed with OMP_NUM_THREADS unset here, 2 BLAS threads, and Ray's
+    # default of 1 in its workers). Where they are unset Ray's default stays: one per worker.
+    env = {k: os.environ[k] for k in THREAD_VARIABLES if k in os.environ}
+    env["MUJOCO_GL"] = os.environ.get("MUJOCO_GL", "egl")
     common: dict[str, Any] = {
         "include_dashboard": False, "log_to_driver": False, "configure_logging": False,
         "runtime_env": {"env_vars": env}, "namespace": "datafarm",

@@ -13,12 +13,13 @@ reason ("no skeleton", "no placement", "no IK", "motion failure", "execution fai
 processes (one core each), which plan, execute, score and encode (`prepare_episode`); this
 process commits their outcomes in seed order. With `ray` (`datafarm generate --ray`), actors on
 a Ray cluster run the attempts instead (`datafarm.pipeline.cluster`), committed here in the same
-way. However the attempts were spread, the dataset is byte for byte the same (the two files that
-record wall times, `meta/generate_log.jsonl` and `meta/alignment.jsonl`, excepted). With one
-worker, a success's images are encoded in a background thread (`background_encoding`) while the
-next attempt plans and executes (PNG encoding and planning both run mostly outside the GIL), and
-it is committed when that attempt is done (or at once when it was the last one needed); the
-dataset is byte for byte the one that encoding in the foreground writes.
+way. However the attempts were spread, the dataset is byte for byte the same under the same
+BLAS/OpenMP thread settings (`datafarm.pipeline.cluster`; the two files that record wall times,
+`meta/generate_log.jsonl` and `meta/alignment.jsonl`, excepted). With one worker, a success's
+images are encoded in a background thread (`background_encoding`) while the next attempt plans
+and executes (PNG encoding and planning both run mostly outside the GIL), and it is committed
+when that attempt is done (or at once when it was the last one needed); the dataset is byte for
+byte the one that encoding in the foreground writes.
 
 Time is accounted per stage: plan (the planner), execute (physics and capture, minus
 rendering), render (the cameras), write (the dataset: encoding, in the background thread's own
@@ -521,9 +522,9 @@ def generate(
     one per CPU); see `datafarm.pipeline.cluster`. retime: the retiming preset of the modes that
     retime ("paper": the paper's 16 x 500 Adam steps; "fast": `RetimeConfig.fast`). Outcomes
     are committed in seed order whichever worker finished first, so the dataset holds the first
-    `n` successes in seed order, as with one worker, byte for byte (`meta/generate_log.jsonl`
-    and `meta/alignment.jsonl` record wall times and differ; `meta/datafarm.json` leaves out how
-    the run was spread).
+    `n` successes in seed order, as with one worker, byte for byte under the same thread
+    settings (`meta/generate_log.jsonl` and `meta/alignment.jsonl` record wall times and differ;
+    `meta/datafarm.json` leaves out how the run was spread).
     A dataset this function left unfinished at `out` is resumed (the module docstring);
     `overwrite` replaces a dataset datafarm wrote instead. on_start(found) is called once every
     check has passed, with the episodes found there (0 for a new dataset), before the first
