@@ -115,7 +115,12 @@ def _start(root: Path, n: int) -> subprocess.Popen[str]:
         "--out",
         str(root),
     ]
-    return subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT at its default in the child even where this test runs in the background (a shell
+    # starts background jobs with SIGINT ignored, and Python then never raises KeyboardInterrupt).
+    return subprocess.Popen(
+        argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )  # fmt: skip
 
 
 def _wait_for(root: Path, proc: subprocess.Popen[str], episodes: int, timeout: float = 400) -> None:
