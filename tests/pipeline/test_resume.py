@@ -156,9 +156,11 @@ def test_killed_and_interrupted_runs_resume_to_n(tmp_path: Path) -> None:
     assert proc.returncode == 130, (killed_at, _committed(root), out, err)
     assert f"resuming {root}: found {killed_at} of {N} demonstrations" in out
     interrupted_at = _committed(root)
-    lines = [line for line in err.splitlines() if line.strip()]
+    # --no-images: the openpi camera warning comes first (once the run has started), then one line.
+    lines = [line for line in err.splitlines() if line.strip() and not line.startswith("warning: ")]
     assert lines == [f"datafarm: {root}: interrupted with {interrupted_at} of {N} demonstrations committed; "
                      "run the same command again to resume"]  # fmt: skip
+    assert err.startswith(f"warning: {root}: --format openpi targets openpi")
     assert "Traceback" not in err
 
     proc = _start(root, N)
