@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 from collections import deque
 from collections.abc import Generator, Sequence
 from typing import Any
@@ -37,6 +38,7 @@ from datafarm.pipeline.generate import (
     STAGES,
     AttemptOutcome,
     AttemptRecord,
+    _exit_on_signal,
     _init_worker,
     _worker_attempt,
 )
@@ -140,7 +142,7 @@ def ray_outcomes(
     local_cpus = workers or os.cpu_count() or 1
     started = connect(address, local_cpus)
     # SIGTERM as SystemExit, so that the `finally` below kills the actors (as the process pool does).
-    main = signal.getsignal(signal.SIGTERM) if _main_thread() else None
+    main = signal.getsignal(signal.SIGTERM) if threading.current_thread() is threading.main_thread() else None
     if main is not None:
         signal.signal(signal.SIGTERM, _exit_on_signal)
     actors: list[Any] = []
@@ -201,13 +203,3 @@ def _schedule(seeds: Sequence[int], pool: list[Any], new_actor: Any) -> Generato
                     done[s] = _failed(s, _one_line(exc))
             dispatch(actor)
         yield done.pop(seed)
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()
-
-
-def _exit_on_signal(signum: int, frame: object) -> None:
-    raise SystemExit(128 + signum)
