@@ -241,6 +241,9 @@ def _init_worker(cfg: EvaluateConfig, task: str, folder: Path) -> None:
 
     import torch
 
+    from datafarm.procs import die_with_parent
+
+    die_with_parent()  # a parent killed with SIGKILL takes us with it (datafarm.procs)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops us
     torch.set_num_threads(1)
     _WORKER["trials"] = _Trials(cfg, task, folder)

@@ -319,6 +319,9 @@ def _init_worker(
 
     import torch
 
+    from datafarm.procs import die_with_parent
+
+    die_with_parent()  # a parent killed with SIGKILL takes us with it (datafarm.procs)
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole group: the parent stops us
     torch.set_num_threads(1)  # one core per worker

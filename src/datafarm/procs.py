@@ -1,0 +1,55 @@
+"""Worker processes that end with the process that started them.
+
+`multiprocessing`'s pool workers outlive a parent that is killed with SIGKILL (an out-of-memory
+kill, `kill -9`, a batch scheduler's hard stop): nothing runs in the parent to stop them, and
+each worker holds both ends of the pool's task pipe, so it never sees end-of-file. Measured on
+`datafarm generate --workers 2` before this module: 35 s after a SIGKILL of the parent both
+workers were still planning at full CPU (790-840 MB each), so every kill and resume would have
+left two more behind.
+
+`die_with_parent` makes a pool worker go when its parent does. On Linux the kernel delivers
+SIGKILL (`prctl(PR_SET_PDEATHSIG)`); elsewhere a daemon thread waits on the sentinel that
+`multiprocessing` keeps open to the parent. No maintained library offers this for
+`multiprocessing` pools (torch does it only inside `torch.multiprocessing.spawn`), hence the few
+lines here.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import signal
+import sys
+import threading
+
+PR_SET_PDEATHSIG = 1  # linux/prctl.h
+
+
+def die_with_parent() -> None:
+    """Call first thing in a `multiprocessing` worker (a pool's initializer): SIGKILL this
+    process when the process that started it exits; exit at once if it already has. A no-op
+    outside a `multiprocessing` child.
+
+    Linux's death signal follows the parent *thread* that started the worker: pool workers are
+    started by the thread that builds the pool (or by the pool's own handler thread), and both
+    live as long as the pool."""
+    parent = multiprocessing.parent_process()
+    if parent is None or parent.pid is None:
+        return
+    armed = False
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        armed = ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) == 0
+    if not armed:  # pragma: no cover - macOS, or a kernel that refuses prctl
+        sentinel = parent.sentinel
+        threading.Thread(
+            target=_exit_when_ready, args=(sentinel,), name="datafarm-parent-watch", daemon=True
+        ).start()
+    if os.getppid() != parent.pid:  # the parent died while this process was starting
+        os._exit(1)
+
+
+def _exit_when_ready(sentinel: int) -> None:  # pragma: no cover - see die_with_parent
+    multiprocessing.connection.wait([sentinel])
+    os._exit(1)
