@@ -160,8 +160,12 @@ def run_frames(
         action = np.asarray(policy(k), dtype=float)
         recorder.record_action(action)
         send(action)
+        if monitor is None:  # the frame's steps in one call: the same steps, the target checked once
+            if end > start:
+                robot.step(end - start)
+            continue
         for i in range(start + 1, end + 1):
             robot.step()
-            if monitor is not None and monitor(i):
+            if monitor(i):
                 return k + 1
     return num_frames
