@@ -23,10 +23,22 @@ from datafarm.reference.readers import read_episodes
 from datafarm.trajectory.descriptors import DESCRIPTOR_NAMES, descriptors
 from tests.export.test_lerobot import make_episode
 
+# derandomize: the same 40 examples on every run, so CI's verdict does not depend on luck (a
+# random run once found the arc-length case `_clean_stroke` now handles).
 SETTINGS = settings(
-    max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
-)
+    max_examples=40, deadline=None, derandomize=True,
+    suppress_health_check=[HealthCheck.function_scoped_fixture],
+)  # fmt: skip
 ANY_FLOAT = st.floats(allow_nan=True, allow_infinity=True, width=64)
+
+
+def test_the_arc_fraction_survives_steps_far_apart_in_scale() -> None:
+    """The case a random run found: a 1e15 rad jump, then a 0.125 rad step."""
+    q = np.zeros((3, 7))
+    q[0, 0], q[1, 1] = 1.125899906842624e15, 0.125
+    path = arc_length_path([q])
+    s = path.s[0, : int(path.n[0])].numpy()
+    assert s[0] == 0.0 and s[-1] == 1.0 and np.all(np.diff(s) > 0)
 
 
 @SETTINGS

@@ -160,7 +160,10 @@ def _clean_stroke(index: int, q: np.ndarray) -> np.ndarray:
         raise InputError(
             f"stroke {index}: joint-space length overflows (waypoints up to {np.abs(q).max():.3g} rad)"
         )
-    keep = np.concatenate([[True], steps > MIN_STEP])
+    # A step below the float resolution of the stroke's length would not advance the arc
+    # fraction s (found by hypothesis: a 1e15 rad jump, then 0.125 rad, gave s = 0, 1, 1); on
+    # real strokes (lengths of a few rad) the bound is MIN_STEP.
+    keep = np.concatenate([[True], steps > max(MIN_STEP, 8 * np.finfo(np.float64).eps * steps.sum())])
     out = q[keep]
     out[-1] = q[-1]  # the end configuration (a gripper event) is kept exactly
     if len(out) < 2:
