@@ -47,12 +47,25 @@ def test_addresses_are_checked_before_any_work() -> None:
         GenerateConfig("plate", ray=" ")
 
 
-def _generate(out: Path, *options: str, images: bool = False) -> subprocess.CompletedProcess[str]:
+def _generate(
+    out: Path, *options: str, images: bool = False, task: str = "tray", n: int = 2
+) -> subprocess.CompletedProcess[str]:
     """`datafarm generate --task tray --n 2` in a subprocess with one BLAS/OpenMP thread: the
     dataset's bytes depend on the thread count (OpenBLAS splits its sums by it), and Ray starts
     its workers with one unless the caller sets it, so the comparisons pin it everywhere."""
     exe = Path(sys.executable).with_name("datafarm")
-    argv = [str(exe), "generate", "--task", "tray", "--n", "2", "--max-attempts", "3", "--out", str(out)]
+    argv = [
+        str(exe),
+        "generate",
+        "--task",
+        task,
+        "--n",
+        str(n),
+        "--max-attempts",
+        str(n + 1),
+        "--out",
+        str(out),
+    ]
     env = os.environ | {"OMP_NUM_THREADS": "1"}
     return subprocess.run(
         [*argv, *([] if images else ["--no-images"]), *options], env=env, capture_output=True, text=True,
@@ -72,6 +85,18 @@ def test_a_local_ray_cluster_writes_the_same_bytes_as_one_process(tmp_path: Path
     assert a == b, sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
     log = [json.loads(x) for x in (tmp_path / "ray" / "meta" / "generate_log.jsonl").read_text().splitlines()]
     assert [row["seed"] for row in log] == [0, 1] and all(r["seconds"]["plan"] > 0 for r in log)
+
+
+@pytest.mark.slow
+def test_four_plate_demonstrations_on_ray_match_one_process(tmp_path: Path) -> None:
+    """Issue 22's check as it is worded: 4 plate demonstrations (images off, to keep CI's time)
+    on a local 2-CPU Ray cluster hold the same bytes as one process's."""
+    _generate(tmp_path / "one", task="plate", n=4)
+    _generate(tmp_path / "ray", "--ray", "local", "--workers", "2", task="plate", n=4)
+    a, b = digests(tmp_path / "one"), digests(tmp_path / "ray")
+    info = json.loads((tmp_path / "ray" / "meta" / "info.json").read_text())
+    assert info["total_episodes"] == 4 and sum(k.endswith(".parquet") for k in a) == 4
+    assert a == b, sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
 
 
 def _parent(pid: int) -> int:
