@@ -20,7 +20,11 @@ Measured 2026-12-24 (2 cores shared with other jobs: wall times inflated and noi
 18.6 s per further million frames; est DROID 8.5 min. The whole fit (``--phase fit``, demo
 schedule, run by hand with the same command): 1,000,516 frames 2.64 GB, 39 min 17 s (E_phi
 2,105 s, the cores shared with four other jobs); 4,905,822 frames 3.73 GB (1.41x), 5 min 17 s
-(E_phi 236 s, cores nearly idle): the wall times are not comparable.
+(E_phi 236 s, cores nearly idle): the wall times are not comparable. Rerun by hand with
+`OMP_NUM_THREADS=1` beside three other jobs: the first 1,002,508 frames 2.61 GB, 7.9 min; an
+exact 5M corpus (`-n 19400`, 5,040,707 frames) 1.75 GB, 7.9 min. Peak RSS varies by up to
+1 GB between runs of the same size (how much freed memory the allocator keeps), more than it
+grows with the corpus.
 """
 
 from __future__ import annotations
