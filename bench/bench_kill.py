@@ -16,7 +16,8 @@ kill:
   dashboard and runtime-env agents once they notice their raylet is gone, so they are counted
   apart), and after the last run every one of them must be gone.
 The kills fall at delays drawn uniformly up to 1.5 times the uninterrupted run's time to its
-first commit (at most 90 s), so that some runs commit before they die.
+first commit, measured in the same run, so that some runs commit before they die whatever the
+load (a cap of 90 s on a loaded machine, where the first commit took longer, let none commit).
 The finished datasets are compared byte for byte with an uninterrupted `--workers 2` run of the
 same seeds (the baseline, run first; `meta/generate_log.jsonl` and `meta/alignment.jsonl`
 record wall times and are left out), and the wall time of the killed-and-resumed run is given
@@ -45,7 +46,6 @@ TASK = "tray"
 ENGINES = {"workers": ["--workers", "2"], "ray": ["--ray", "local", "--workers", "2"]}
 WALL_TIME_FILES = {"generate_log.jsonl", "alignment.jsonl"}  # record wall times (README)
 RAY_AGENTS = ("DashboardAgent", "RuntimeEnvAgent")
-MAX_DELAY_S = 90.0  # bounds the run where a loaded machine makes the first commit slow
 
 
 def command(root: Path, n: int, engine: str) -> list[str]:
@@ -232,7 +232,7 @@ def run(quick: bool = False) -> dict[str, float]:
         # Delays up to 1.5 times the first commit's time (a success is committed once the
         # attempt after it is done): some runs commit before the kill, and others die while
         # starting, planning, rendering or writing.
-        max_delay_s = min(1.5 * figures["first_commit_s"], MAX_DELAY_S)
+        max_delay_s = 1.5 * figures["first_commit_s"]
         figures["max_delay_s"] = max_delay_s
         reference = files(base)
         for engine in ENGINES:
