@@ -1,11 +1,11 @@
 """Worker processes that end with the process that started them.
 
 `multiprocessing`'s pool workers outlive a parent that is killed with SIGKILL (an out-of-memory
-kill, `kill -9`, a batch scheduler's hard stop): nothing runs in the parent to stop them, and
-each worker holds both ends of the pool's task pipe, so it never sees end-of-file. Measured on
-`datafarm generate --workers 2` before this module: 35 s after a SIGKILL of the parent both
-workers were still planning at full CPU (790-840 MB each), so every kill and resume would have
-left two more behind.
+kill, `kill -9`, a batch scheduler's hard stop): nothing runs in the parent to stop them, and a
+worker only notices when it next talks to the pool. Measured on `datafarm generate --workers 2`
+before this module: 35 s after a SIGKILL of the parent both workers were still planning at full
+CPU (790-840 MB each), and they went only when their attempts ended, about 90 s after the kill,
+so a resumed run shared the cores with them.
 
 `die_with_parent` makes a pool worker go when its parent does. On Linux the kernel delivers
 SIGKILL (`prctl(PR_SET_PDEATHSIG)`); elsewhere a daemon thread waits on the sentinel that
@@ -17,6 +17,7 @@ lines here.
 from __future__ import annotations
 
 import multiprocessing
+import multiprocessing.connection
 import os
 import signal
 import sys
