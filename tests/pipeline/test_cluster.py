@@ -50,9 +50,10 @@ def test_addresses_are_checked_before_any_work() -> None:
 def _generate(
     out: Path, *options: str, images: bool = False, task: str = "tray", n: int = 2
 ) -> subprocess.CompletedProcess[str]:
-    """`datafarm generate --task tray --n 2` in a subprocess with one BLAS/OpenMP thread: the
-    dataset's bytes depend on the thread count (OpenBLAS splits its sums by it), and Ray starts
-    its workers with one unless the caller sets it, so the comparisons pin it everywhere."""
+    """`datafarm generate --task TASK --n N` (tray and 2 by default) in a subprocess with one
+    BLAS/OpenMP thread: the dataset's bytes depend on the thread count (OpenBLAS splits its sums
+    by it), and Ray starts its workers with one unless the caller sets it, so the comparisons pin
+    it everywhere."""
     exe = Path(sys.executable).with_name("datafarm")
     argv = [
         str(exe),
