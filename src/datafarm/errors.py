@@ -48,3 +48,8 @@ class PolicyError(DatafarmError):
     """A policy failed during a rollout: its server is gone or answered with an error, or its
     action chunk has the wrong shape or non-finite values (an evaluation records the trial as
     failed with this message and goes on)."""
+
+
+class TrainingError(DatafarmError):
+    """Model training could not finish: a training process died before the result was
+    committed (names the process and its signal or exit code)."""

@@ -3,13 +3,18 @@ processes kept identical, the result reproducible, the data side the same as one
 
 from __future__ import annotations
 
+import logging
+import os
+import time
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
 
-from datafarm.errors import ConfigError
-from datafarm.reference.distributed import all_reduce_mean
+from datafarm.errors import ConfigError, InputError, TrainingError
+from datafarm.reference.distributed import RESULT_NAME, all_reduce_mean, commit_result, spawn_and_collect
 from datafarm.reference.train_encoder import EncoderTrainConfig, train_encoder
 from tests.reference.fixtures import smooth_joints
 
@@ -62,3 +67,56 @@ def test_processes_need_a_divisible_batch_and_no_negatives() -> None:
         train_encoder(_episodes(), TINY, progress=False, processes=2, negatives=_episodes())
     with pytest.raises(ConfigError, match="processes must be >= 1"):
         train_encoder(_episodes(), TINY, progress=False, processes=0)
+
+
+def _commit_then_abort(rank: int, folder: str) -> None:
+    """Rank 0 commits a result; rank 1 then aborts, as the gloo worker did in CI's teardown."""
+    if rank == 0:
+        commit_result({"weights": torch.arange(3.0)}, folder)
+        return
+    while not (Path(folder) / RESULT_NAME).exists():
+        time.sleep(0.01)
+    os.abort()
+
+
+def _abort_before_commit(rank: int, folder: str) -> None:
+    """Rank 1 aborts at once; rank 0 would commit only after 60 s (spawn terminates it first)."""
+    if rank == 1:
+        os.abort()
+    time.sleep(60)
+    commit_result({"weights": torch.arange(3.0)}, folder)
+
+
+def _raise_in_rank_1(rank: int, folder: str) -> None:
+    """Rank 1 raises a datafarm error, as a bad episode inside a worker would."""
+    if rank == 1:
+        raise InputError("episode 3: 2 frames, need >= 30")
+    time.sleep(60)
+
+
+@pytest.mark.slow  # three spawns of 2 processes that import torch: ~40 s on the shared 2 cores
+def test_a_worker_death_fails_the_run_only_before_the_result_is_committed(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    after = tmp_path / "after"
+    after.mkdir()
+    with caplog.at_level(logging.WARNING, logger="datafarm.reference.distributed"):
+        path = spawn_and_collect(_commit_then_abort, (str(after),), 2, after)
+    torch.testing.assert_close(torch.load(path)["weights"], torch.arange(3.0))
+    assert "died after the result was committed (process 1 terminated with signal SIGABRT)" in caplog.text
+    assert not (after / f"{RESULT_NAME}.tmp").exists()
+
+    before = tmp_path / "before"
+    before.mkdir()
+    with pytest.raises(
+        TrainingError, match=r"^encoder training failed: process 1 terminated with signal SIGABRT$"
+    ):
+        spawn_and_collect(_abort_before_commit, (str(before),), 2, before)
+    assert not list(before.iterdir())
+
+    raised = tmp_path / "raised"
+    raised.mkdir()
+    with pytest.raises(
+        TrainingError, match=r"process 1 raised .*InputError: episode 3: 2 frames, need >= 30$"
+    ):
+        spawn_and_collect(_raise_in_rank_1, (str(raised),), 2, raised)
