@@ -426,6 +426,12 @@ def evaluate_cmd(
     video_every: int = typer.Option(2, "--video-every", min=1, help="Film every N-th frame (2: 7.5 fps)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Processes running trials side by side."),
     retry_failed: bool = typer.Option(False, "--retry-failed", help="Run failed trials on disk again."),
+    name: str | None = typer.Option(
+        None,
+        "--name",
+        help="Label of this policy's results (default: its kind and address or folder). Give each "
+        "checkpoint served at one address its own, or a second one resumes the first's trials.",
+    ),
 ) -> None:
     """Score a policy on a task in simulation through DROID's interface (openpi's DROID client).
 
@@ -437,7 +443,7 @@ def evaluate_cmd(
 
     cfg = EvaluateConfig(
         policy, task, trials, first_trial, scenes, convention, open_loop_horizon, max_frames,
-        not no_video, video_every, workers, retry_failed,
+        not no_video, video_every, workers, retry_failed, name,
     )  # fmt: skip
     bar = Progress("{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     job = bar.add_task("trials", total=trials)
@@ -445,7 +451,9 @@ def evaluate_cmd(
     def on_trial(done: int, total: int, rec: dict | None) -> None:
         if rec is None:
             if done:
-                typer.echo(f"resuming {out}: found {done} of {total} trials")
+                unnamed = cfg.spec.kind == "ws" and name is None
+                hint = f" of the policy at {policy} (a new checkpoint there needs --name)" if unnamed else ""
+                typer.echo(f"resuming {out}: found {done} of {total} trials{hint}")
             bar.update(job, completed=done, total=total)
             bar.start()
             return

@@ -191,6 +191,31 @@ def test_a_gone_server_fails_the_trial_and_the_run_goes_on(dataset: Path, tmp_pa
     assert summary["failed"] == 1 and summary["success_ci"][1] == pytest.approx(0.7935, abs=1e-4)
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return int(probe.getsockname()[1])
+
+
+def test_name_labels_a_served_policy_and_resumes_across_addresses(dataset: Path, tmp_path: Path) -> None:
+    first, second = f"ws://127.0.0.1:{_free_port()}", f"ws://127.0.0.1:{_free_port()}"
+    common = ["--scenes", str(dataset), "--out", str(tmp_path), "--max-frames", "8"]
+    code, output = _evaluate("--policy", first, "--name", "ckpt-a", *common)  # no server: a failed trial
+    assert code == 0, output
+    assert (tmp_path / "plate" / "ckpt-a" / "trials" / "0000.json").is_file()
+    code, output = _evaluate("--policy", second, "--name", "ckpt-a", *common)  # the server moved
+    assert code == 0 and "found 1 of 1 trials\n" in output, output
+    assert [r["policy"] for r in json.loads((tmp_path / "summary.json").read_text())["runs"]] == ["ckpt-a"]
+    code, output = _evaluate("--policy", first, *common)  # unnamed: its own folder, by address
+    assert code == 0 and (tmp_path / "plate" / f"ws-127.0.0.1_{first.rsplit(':', 1)[1]}").is_dir()
+    code, output = _evaluate("--policy", first, *common)
+    assert f"found 1 of 1 trials of the policy at {first} (a new checkpoint there needs --name)" in output
+    code, output = _evaluate("--policy", first, "--name", "../up", *common)
+    assert code == 2 and "--name must be letters, digits" in output and not (tmp_path.parent / "up").exists()
+
+
 def test_bad_input_is_one_line(dataset: Path, tmp_path: Path) -> None:
     code, output = _evaluate("--policy", "grpc://x", "--out", str(tmp_path), "--task", "plate")
     assert code == 2 and "--policy must be ws://HOST:PORT" in output

@@ -1,13 +1,16 @@
 """`datafarm evaluate`: trials of one policy on one task, scored, with videos, resumable.
 
-A run lives in `OUT/<task>/<policy label>/`: `config.json` (the settings), `trials/NNNN.json`
+A run lives in `OUT/<task>/<policy label>/` (the label: `name` when given, else the policy's kind
+and address or folder, e.g. `ws-gpu-box_8000`): `config.json` (the settings), `trials/NNNN.json`
 (one per trial, written whole through a temporary name: the trial index, scene seed, the
 replayed episode if any, status "ok" or "failed" with its reason, the subgoals met, success,
 progress, steps (15 Hz frames), policy requests, wall and policy seconds, the video's path)
 and `videos/NNNN.mp4` (the exterior camera, 7.5 fps by default: `video_every`). A trial whose
 file exists is not run again (`retry_failed` re-runs the failed ones), so the same command
 resumes an interrupted run and a larger --trials extends it; other settings are refused, naming
-them.
+them. A served policy is known only by its address, so two checkpoints served in turn at one
+address share a folder (the second would resume the first's trials): `name` tells them apart,
+and with it a run resumes under the name even when the server comes back on another address.
 
 The trials' scenes: evaluation seeds (`tasks.scenes.evaluation_seeds`, from `first_trial` on)
 for a served or LeRobot policy; the recorded episodes' own seeds and starts for a replay policy,
@@ -25,6 +28,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass
@@ -50,6 +54,7 @@ from datafarm.rates import F_HZ
 from datafarm.tasks.scenes import evaluation_seeds
 
 RESUME_FIELDS = ("task", "policy", "scenes", "convention", "first_trial", "open_loop_horizon", "max_frames")
+NAME_PATTERN = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]*")  # a --name: one file-name-safe folder
 
 
 @dataclass(frozen=True)
@@ -68,9 +73,14 @@ class EvaluateConfig:
     video_every: int = 2
     workers: int = 1
     retry_failed: bool = False
+    name: str | None = None  # the run's folder label (the policy's own label when None)
 
     def __post_init__(self) -> None:
         parse_policy(self.policy)  # InputError naming --policy
+        if self.name is not None and not NAME_PATTERN.fullmatch(self.name):
+            raise InputError(
+                f"--name must be letters, digits, '.', '_' or '-' (not starting with '.'), got {self.name!r}"
+            )
         if self.trials < 1 or self.first_trial < 0 or self.workers < 1:
             raise ConfigError("need --trials >= 1, --first-trial >= 0 and --workers >= 1")
         if self.task is not None and self.task not in EVAL_TASKS:
@@ -135,7 +145,7 @@ def plan_trials(cfg: EvaluateConfig) -> list[TrialSpec]:
 
 
 def run_dir(out: Path, task: str, cfg: EvaluateConfig) -> Path:
-    label = cfg.spec.name + ("" if cfg.convention == "droid" else f"-{cfg.convention}")
+    label = (cfg.name or cfg.spec.name) + ("" if cfg.convention == "droid" else f"-{cfg.convention}")
     return out / task / label
 
 
@@ -152,9 +162,9 @@ def check_resume(folder: Path, settings: dict[str, Any]) -> None:
         old = json.loads(path.read_text())
     except json.JSONDecodeError:
         raise DataError(f"{path}: not valid JSON") from None
-    diffs = [
-        f"{k} ({old.get(k)!r} there, {settings[k]!r} now)" for k in RESUME_FIELDS if old.get(k) != settings[k]
-    ]
+    served_by_name = settings.get("name") is not None and parse_policy(settings["policy"]).kind == "ws"
+    fields = [k for k in RESUME_FIELDS if not (served_by_name and k == "policy")]  # its address may change
+    diffs = [f"{k} ({old.get(k)!r} there, {settings[k]!r} now)" for k in fields if old.get(k) != settings[k]]
     if diffs:
         raise DataError(f"{folder}: holds an evaluation with other settings: {'; '.join(diffs)}")
 
