@@ -87,10 +87,7 @@ def spawn_and_collect(
     result_path = folder / RESULT_NAME
     try:
         mp.spawn(worker, args=args, nprocs=processes, join=True)
-    except (
-        mp.ProcessExitedException,
-        mp.ProcessRaisedException,
-    ) as exc:  # a signal or exit code; an exception
+    except (mp.ProcessExitedException, mp.ProcessRaisedException) as exc:  # died, or raised
         if not result_path.exists():
             raise TrainingError(f"encoder training failed: {_describe(exc)}") from exc
         log.warning("a training process died after the result was committed (%s); using the result",
