@@ -55,18 +55,8 @@ def _generate(
     by it), and Ray starts its workers with one unless the caller sets it, so the comparisons pin
     it everywhere."""
     exe = Path(sys.executable).with_name("datafarm")
-    argv = [
-        str(exe),
-        "generate",
-        "--task",
-        task,
-        "--n",
-        str(n),
-        "--max-attempts",
-        str(n + 1),
-        "--out",
-        str(out),
-    ]
+    argv = [str(exe), "generate", "--task", task, "--n", str(n), "--max-attempts", str(n + 1),
+            "--out", str(out)]  # fmt: skip
     env = os.environ | {"OMP_NUM_THREADS": "1"}
     return subprocess.run(
         [*argv, *([] if images else ["--no-images"]), *options], env=env, capture_output=True, text=True,
