@@ -1,4 +1,4 @@
-"""Worker processes that end with the process that started them.
+"""Processes that end with the process that started them, and one writer per output folder.
 
 `multiprocessing`'s pool workers outlive a parent that is killed with SIGKILL (an out-of-memory
 kill, `kill -9`, a batch scheduler's hard stop): nothing runs in the parent to stop them, and a
@@ -16,12 +16,18 @@ lines here.
 
 from __future__ import annotations
 
+import errno
 import multiprocessing
 import multiprocessing.connection
 import os
 import signal
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from datafarm.errors import OutputError
 
 PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -54,3 +60,37 @@ def die_with_parent() -> None:
 def _exit_when_ready(sentinel: int) -> None:  # pragma: no cover - see die_with_parent
     multiprocessing.connection.wait([sentinel])
     os._exit(1)
+
+
+@contextmanager
+def exclusive_writer(root: Path, what: str) -> Iterator[None]:
+    """Hold an exclusive lock on the folder `root` (created if missing) while the block runs;
+    OutputError naming `root` at once if another process holds it.
+
+    Two `datafarm generate` runs on one --out would each commit the next seed's episode, and
+    the dataset would hold duplicates. The lock is `flock` on the folder itself, so it needs no
+    file of its own, survives `--overwrite` (which empties the folder but keeps it) and goes
+    with the process that holds it, however that process ends (SIGKILL included). Spawned
+    workers do not inherit it (Python's descriptors are not inheritable). Where the file
+    system cannot lock a folder (some NFS mounts) or the platform has no `flock`, the block
+    runs unlocked: one run per folder is then up to the user."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield
+        return
+    root.mkdir(parents=True, exist_ok=True)
+    fd = os.open(root, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN):
+                raise OutputError(
+                    f"{root}: another {what} is writing here; wait for it to end, or choose another --out"
+                ) from None
+            if exc.errno not in (errno.EBADF, errno.ENOLCK, errno.EINVAL, errno.ENOTSUP):
+                raise
+        yield
+    finally:
+        os.close(fd)  # releases the lock

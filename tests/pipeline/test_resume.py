@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from datafarm.errors import DataError
+from datafarm.errors import DataError, OutputError
 from datafarm.pipeline.generate import generate
 from datafarm.planning.tamp import PlannerConfig
 
@@ -61,6 +61,31 @@ def test_an_empty_interrupted_dataset_does_not_block_other_settings(tmp_path: Pa
     summary = generate("tray", n=1, seed=5, out=root, images=False, max_attempts=1, planner=NEVER_IK)
     assert summary.task == "tray" and _provenance(root)["config"]["task"] == "tray"
     assert _log_seeds(root) == [5]
+
+
+HOLDER = """
+import sys, time
+from pathlib import Path
+from datafarm.procs import exclusive_writer
+with exclusive_writer(Path(sys.argv[1]), "test holder"):
+    print("held", flush=True)
+    time.sleep(120)
+"""
+
+
+def test_a_folder_another_live_run_writes_is_refused_until_that_run_dies(tmp_path: Path) -> None:
+    root = tmp_path / "d"
+    holder = subprocess.Popen([sys.executable, "-c", HOLDER, str(root)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline() == "held\n"
+        with pytest.raises(OutputError, match=f"^{root}: another `datafarm generate` is writing here; wait"):
+            generate("tray", n=1, out=root, images=False, planner=NEVER_IK, max_attempts=1)
+        assert list(root.iterdir()) == []  # refused before it wrote anything
+    finally:
+        holder.kill()  # SIGKILL: the lock goes with the process
+        holder.wait(timeout=10)
+    summary = generate("tray", n=1, out=root, images=False, planner=NEVER_IK, max_attempts=1)
+    assert summary.failures and _log_seeds(root) == [0]
 
 
 def test_a_planner_change_is_refused_once_episodes_exist(tmp_path: Path) -> None:

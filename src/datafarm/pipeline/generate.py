@@ -37,6 +37,9 @@ alignment records and the log are cut to match, and the run continues with the s
 last one logged, to `n` successes in all. Every episode's alignment record is written before
 the episode is committed, so a committed episode always has one. A run that has committed no
 episode yet is restarted under any settings. Ctrl-C raises `RunInterruptedError` (exit 130).
+One run writes a folder at a time: a second `generate` on a folder that a live run holds
+(`procs.exclusive_writer`, a lock that goes with its process) is refused with OutputError
+before it writes anything, where two would have committed the same seeds twice.
 
 Modes (`datafarm.pipeline.alignment`): `raw`, the three ablations and `datafarm`; every mode but
 `raw` needs `model` (a `ReferenceModel` bundle), which `raw` uses only to fill in the alignment
@@ -83,6 +86,7 @@ from datafarm.pipeline.alignment import (
     planner_hooks,
 )
 from datafarm.planning.tamp import PlanFailure, PlannerConfig, plan_task
+from datafarm.procs import exclusive_writer
 from datafarm.reference.bundle import ReferenceModel
 from datafarm.reference.episode import Episode
 from datafarm.sim.execute import ExecutionConfig, ExecutionResult, execute
@@ -557,28 +561,29 @@ def generate(
     reference = ReferenceModel.load(model) if model is not None else None
     hooks = planner_hooks(mode, reference, planner, retiming=retime_preset(retime))
     provenance = _provenance(cfg, hooks.planner)
-    writer = _open_dataset(root, spec, provenance, overwrite)
-    found = writer.total_episodes
-    last = _reconcile_run_files(root / "meta", found)
-    remaining = [s for s in seeds if last is None or s > last]
-    if on_start is not None:
-        on_start(found)
-    start = time.perf_counter()
-    try:
-        records = _run(writer, cfg, remaining, hooks, reference, planner, background_encoding, progress)
-    except KeyboardInterrupt:
-        raise RunInterruptedError(
-            f"{root}: interrupted with {writer.total_episodes} of {n} demonstrations committed; "
-            "run the same command again to resume"
-        ) from None
-    writer.write_provenance(provenance | {"complete": True})
-    failures = Counter(r.outcome for r in records if r.outcome != "success")
-    stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
-    successes = sum(r.outcome == "success" for r in records)
-    return GenerateSummary(
-        task, mode, root, successes, dict(failures), tuple(records), time.perf_counter() - start, stages,
-        found=found,
-    )  # fmt: skip
+    with exclusive_writer(root, "`datafarm generate`"):  # OutputError now if another run writes here
+        writer = _open_dataset(root, spec, provenance, overwrite)
+        found = writer.total_episodes
+        last = _reconcile_run_files(root / "meta", found)
+        remaining = [s for s in seeds if last is None or s > last]
+        if on_start is not None:
+            on_start(found)
+        start = time.perf_counter()
+        try:
+            records = _run(writer, cfg, remaining, hooks, reference, planner, background_encoding, progress)
+        except KeyboardInterrupt:
+            raise RunInterruptedError(
+                f"{root}: interrupted with {writer.total_episodes} of {n} demonstrations committed; "
+                "run the same command again to resume"
+            ) from None
+        writer.write_provenance(provenance | {"complete": True})
+        failures = Counter(r.outcome for r in records if r.outcome != "success")
+        stages = {k: sum(r.seconds[k] for r in records) for k in STAGES}
+        successes = sum(r.outcome == "success" for r in records)
+        return GenerateSummary(
+            task, mode, root, successes, dict(failures), tuple(records), time.perf_counter() - start, stages,
+            found=found,
+        )  # fmt: skip
 
 
 def _run(
