@@ -63,7 +63,11 @@ def bare_seconds(frames: int) -> float:
             renderer.update_scene(data, camera=WRIST)
             resize_with_pad(renderer.render())
             resize_with_pad(ext)
+        # The arm placed kinematically each frame, at rest: its torque motors get no command, so
+        # with qvel kept, gravity's speed would build up frame after frame until MuJoCo
+        # reported the simulation unstable (and reset it) about 290 frames in.
         data.qpos[:7] = HOME + 0.1 * np.sin(2 * np.pi * k / 90.0 + np.arange(7))
+        data.qvel[:7] = 0.0
         for _ in range(round((k + 1) / (15 * dt)) - round(k / (15 * dt))):
             mujoco.mj_step(model, data)
     renderer.close()
