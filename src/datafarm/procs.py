@@ -79,8 +79,11 @@ def exclusive_writer(root: Path, what: str) -> Iterator[None]:
     except ImportError:  # pragma: no cover - Windows
         yield
         return
-    root.mkdir(parents=True, exist_ok=True)
-    fd = os.open(root, os.O_RDONLY)
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+        fd = os.open(root, os.O_RDONLY)
+    except OSError as exc:
+        raise OutputError(f"{root}: cannot open the folder ({exc.strerror or exc})") from None
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
