@@ -174,13 +174,16 @@ def test_evaluate_through_a_served_replay(
     assert code == 2 and "other settings: max_frames" in output
 
 
-def test_a_gone_server_fails_the_trial_and_the_run_goes_on(dataset: Path, tmp_path: Path) -> None:
+def _free_port() -> int:
     import socket
 
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    args = ["--policy", f"ws://127.0.0.1:{port}", "--scenes", str(dataset), "--out", str(tmp_path)]
+        return int(probe.getsockname()[1])
+
+
+def test_a_gone_server_fails_the_trial_and_the_run_goes_on(dataset: Path, tmp_path: Path) -> None:
+    args = ["--policy", f"ws://127.0.0.1:{_free_port()}", "--scenes", str(dataset), "--out", str(tmp_path)]
     code, output = _evaluate(*args, "--max-frames", "8")
     assert code == 0, output
     (trial_file,) = (tmp_path / "plate").glob("*/trials/0000.json")
@@ -189,14 +192,6 @@ def test_a_gone_server_fails_the_trial_and_the_run_goes_on(dataset: Path, tmp_pa
     assert trial["success"] is False and trial["progress"] == 0.0
     summary = json.loads((tmp_path / "summary.json").read_text())["runs"][0]
     assert summary["failed"] == 1 and summary["success_ci"][1] == pytest.approx(0.7935, abs=1e-4)
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return int(probe.getsockname()[1])
 
 
 def test_name_labels_a_served_policy_and_resumes_across_addresses(dataset: Path, tmp_path: Path) -> None:
