@@ -42,9 +42,10 @@ from pathlib import Path
 import av
 import pyarrow.parquet as pq
 
+from datafarm.pipeline.generate import WALL_TIME_FILES
+
 TASK = "tray"
 ENGINES = {"workers": ["--workers", "2"], "ray": ["--ray", "local", "--workers", "2"]}
-WALL_TIME_FILES = {"generate_log.jsonl", "alignment.jsonl"}  # record wall times (README)
 RAY_AGENTS = ("DashboardAgent", "RuntimeEnvAgent")
 
 
@@ -151,7 +152,7 @@ def files(root: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(root)): p.read_bytes()
         for p in sorted(root.rglob("*"))
-        if p.is_file() and p.name not in WALL_TIME_FILES
+        if p.is_file() and str(p.relative_to(root)) not in WALL_TIME_FILES
     }
 
 

@@ -17,19 +17,15 @@ import pytest
 
 from datafarm.errors import ConfigError, InputError
 from datafarm.pipeline.cluster import check_reachable
-from datafarm.pipeline.generate import GenerateConfig
-
-# The files that record wall times (per-attempt seconds, the aligners' clocks): everything else
-# of a dataset is the same byte for byte however the run was spread.
-TIMED = {"meta/generate_log.jsonl", "meta/alignment.jsonl"}
+from datafarm.pipeline.generate import WALL_TIME_FILES, GenerateConfig
 
 
 def digests(root: Path) -> dict[str, str]:
-    """sha256 of every file under root but the timed ones, by relative path."""
+    """sha256 of every file under root but those that record wall times, by relative path."""
     out = {}
     for path in sorted(root.rglob("*")):
         rel = str(path.relative_to(root))
-        if path.is_file() and rel not in TIMED:
+        if path.is_file() and rel not in WALL_TIME_FILES:
             out[rel] = hashlib.sha256(path.read_bytes()).hexdigest()
     return out
 

@@ -99,6 +99,9 @@ from datafarm.tasks.scenes import TASKS, generation_seeds, sample_scene
 log = logging.getLogger(__name__)
 
 STAGES = ("plan", "execute", "render", "write")
+# A dataset's files that record wall times (per-attempt seconds, the aligners' clocks), so the
+# only ones that differ between otherwise identical runs (README, "Reproducibility").
+WALL_TIME_FILES = ("meta/generate_log.jsonl", "meta/alignment.jsonl")
 # GenerateConfig fields that decide a dataset's content: a resumed run must share them
 # (n, max_attempts and workers may change: the dataset holds the first successes in seed order).
 RESUME_FIELDS = ("task", "mode", "seed", "fmt", "images", "model", "retime")
